@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import blas
 
+from ._blas import process_threads
 from ._validation import FloatArray
 
 
@@ -165,8 +166,9 @@ class SymmetricInverse:
             return
         V = self.U @ self.S
         B = self.B
-        for i in range(0, self._m, block):
-            B[i : i + block] += V[i : i + block] @ self.U.T
+        with process_threads():  # O(m^2 r), compute-bound
+            for i in range(0, self._m, block):
+                B[i : i + block] += V[i : i + block] @ self.U.T
         self.tb = None
         self.U = np.empty((self._m, 0))
         self.S = np.empty((0, 0))

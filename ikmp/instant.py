@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ._blas import one_thread
 from ._inverse import NotPositiveDefinite, SymmetricInverse, chol_inv, padded_square
 from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
@@ -217,6 +218,7 @@ class InstantKMP(KMPBase):
         self._refit()
         return True
 
+    @one_thread()
     def predict(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
         mean, cov = super().predict(s)
         if self._check(self._cov_residual, 1, "the covariance solve"):

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
+from ._blas import one_thread, process_threads
 from ._inverse import NotPositiveDefinite, SymmetricInverse
 from ._validation import FloatArray, as_inputs, as_spd, as_vector, positive
 from .kernels import rbf
@@ -28,12 +29,16 @@ log = logging.getLogger("ikmp")
 #: numerically singular (see :meth:`KMPBase._check_conditioning`).
 MAX_SOLVE_RESIDUAL = 1e-2
 
-#: Relative residuals of the mean solve and of a query's covariance solve past which refinement
-#: takes two more steps (an ill-conditioned set: one step leaves an error of ~ the residual
-#: squared). Well-conditioned sets, and the paper's sigma_bar = 1e-9 I points, measure up to
-#: ~1e-7 (mean) and ~1e-11 (covariance).
+#: Relative residual of the mean solve past which refinement takes two more steps (an
+#: ill-conditioned set: one step leaves an error of ~ the residual squared). Well-conditioned
+#: sets, and the paper's sigma_bar = 1e-9 I points, measure up to ~1e-7.
 REFINE_MORE = 1e-6
-REFINE_MORE_COV = 1e-9
+
+#: Bound on the error of a query's quadratic form ``k* M^-1 k*^T`` (in units of
+#: ``k(s*, s*) = 1``) past which its covariance solve takes two more refinement steps; see
+#: :meth:`KMPBase._quadratic_form`. A direct Cholesky solve of these problems is no more
+#: accurate than ~1e-12.
+COV_ERROR_TOL = 1e-13
 
 #: Covariance of a desired point when none is given: the paper's choice for exact adaptation.
 DEFAULT_SIGMA_BAR = 1e-9
@@ -239,6 +244,7 @@ class KMPBase:
             sigma = as_spd(sigma_bar, "sigma_bar", D)
         return ViaPoint(s[0], mu, sigma)
 
+    @one_thread()
     def add_via_point(
         self, s_bar: ArrayLike, mu_bar: ArrayLike, sigma_bar: ArrayLike | None = None
     ) -> int:
@@ -264,6 +270,7 @@ class KMPBase:
     def _add(self, vid: int, point: ViaPoint) -> None:
         self._update(self._set.plan_add(vid, point), point)
 
+    @one_thread()
     def move_via_point(self, vid: int, mu_bar: ArrayLike) -> None:
         """Change only the desired mean of point ``vid`` (a drag in output space)."""
         self._check_id(vid)
@@ -278,6 +285,7 @@ class KMPBase:
                 self._refit()
                 raise
 
+    @one_thread()
     def remove_via_point(self, vid: int) -> None:
         """Remove point ``vid``, restoring the reference point it replaced."""
         self._check_id(vid)
@@ -362,6 +370,22 @@ class KMPBase:
 
         O(N^3 D^3); the batch model does this on every change.
         """
+        with process_threads():  # compute-bound: the process's BLAS threads
+            self._factor()
+        Wm = self._Wm
+        mu = self._set.mu.reshape(-1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            coef = self._refine(Wm, self.lambda_mean, mu, Wm.dot(mu))
+        if not np.all(np.isfinite(coef)):
+            raise NotPositiveDefinite(
+                "the solve of K + lambda Sigma overflowed (means too large for the covariances): "
+                "rescale the data"
+            )
+        self._coef = coef
+        self.n_refits += 1
+
+    def _factor(self) -> None:
+        """The kernel matrix and both inverses of the active set (eqs. 2-4, Cholesky)."""
         self._K = rbf(self._set.s, self._set.s, self.kh)
         try:
             Wm = self._build_inverse(self.lambda_mean)
@@ -375,16 +399,6 @@ class KMPBase:
                 f"{exc}: the desired points make the problem ill-conditioned "
                 "(e.g. conflicting points at the same input with tiny covariance)"
             ) from None
-        mu = self._set.mu.reshape(-1)
-        with np.errstate(over="ignore", invalid="ignore"):
-            coef = self._refine(Wm, self.lambda_mean, mu, Wm.dot(mu))
-        if not np.all(np.isfinite(coef)):
-            raise NotPositiveDefinite(
-                "the solve of K + lambda Sigma overflowed (means too large for the covariances): "
-                "rescale the data"
-            )
-        self._coef = coef
-        self.n_refits += 1
 
     # ------------------------------------------------------------------ exact products
     def _matvec(self, lam: float, X: FloatArray) -> FloatArray:
@@ -420,6 +434,7 @@ class KMPBase:
     def _kernel_row(self, Sq: FloatArray) -> FloatArray:
         return rbf(Sq, self._set.s, self.kh)
 
+    @one_thread()
     def predict_mean(self, s: ArrayLike) -> FloatArray:
         """Mean of eq. (1), ``k* (K + lambda_m Sigma)^-1 mu``.
 
@@ -436,6 +451,7 @@ class KMPBase:
             mean = self._kernel_row(Sq) @ self._coef.reshape(self._set.n, self.output_dim)
         return _finite_prediction(mean)
 
+    @one_thread()
     def predict(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Mean and covariance of eq. (1).
 
@@ -496,7 +512,8 @@ class KMPBase:
         """``k* (K + lambda_c Sigma)^-1 k*^T`` per query, ``k* = kq[q] (x) I_D``, refined.
 
         ``T[q, b] = (W k*^T)[:, b]``, O(Q n^2 D^2); one refinement step against the exact matrix
-        follows, O(Q n^2 D^2) (it needs no second pass over W, see the code).
+        follows, O(Q n^2 D^2) (it needs no second pass over W, see the code), and up to two more
+        for the queries whose error bound is past :data:`COV_ERROR_TOL`.
         """
         Q, n = kq.shape
         D = self.output_dim
@@ -509,23 +526,27 @@ class KMPBase:
         Kt = Kt4.reshape(Q * D, n * D)
         R = Kt - self._matvec(lam, T.T).T
         self._cov_residual = max(self._cov_residual, _relative(R, Kt))
-        # Ill-conditioned (see _refine): two refinement steps for the queries whose own residual
-        # is past REFINE_MORE_COV, decided per query so that a query's result does not depend on
-        # the batch it is predicted in.
-        scale = np.abs(Kt).reshape(Q, -1).max(axis=1)
-        err = np.abs(R).reshape(Q, -1).max(axis=1)
-        # A query far from every point (|k*| below 1e-6) needs no more: its quadratic form's
-        # error, ~ R^T M^-1 R, is below 1e-30 |M^-1| once the residual is below 1e-15.
-        ill = np.flatnonzero(err > REFINE_MORE_COV * np.maximum(scale, 1e-6))
-        if ill.size:
+        # After the correction below, the error of query q's quadratic form is exactly
+        # R_q^T M^-1 R_q, and since K (x) I is positive semi-definite, M >= lambda blockdiag(Sigma_i):
+        # the error is at most sum_i R_qi^T (lambda Sigma_i)^-1 R_qi, O(n D^3) to evaluate. A query
+        # whose bound is past COV_ERROR_TOL (an ill-conditioned set) takes a refinement step (one
+        # pass over W), at most two; decided per query, so a result does not depend on the batch.
+        try:
+            P = np.linalg.inv(self._set.sigma) / lam
+        except np.linalg.LinAlgError:  # no bound (a singular covariance): refine every query
+            P = np.full((n, D, D), np.nan)
+        ill = np.arange(Q)
+        for _ in range(2):
+            Ri = R.reshape(Q, D, n, D)[ill]
+            bound = np.einsum("qbia,iac,qbic->qb", Ri, P, Ri, optimize=True).max(axis=1)
+            ill = ill[~(bound <= COV_ERROR_TOL)]
+            if not ill.size:
+                break
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
-            Ti = T[rows]
-            for _ in range(2):
-                Ti += W.rdot(Kt[rows] - self._matvec(lam, Ti.T).T)
-            T[rows] = Ti
-            R[rows] = Kt[rows] - self._matvec(lam, Ti.T).T
+            T[rows] += W.rdot(R[rows])
+            R[rows] = Kt[rows] - self._matvec(lam, T[rows].T).T
         # One more refinement step without reading W: for any T with R = k*^T - M T,
-        # k* M^-1 k*^T = k* T + T^T R + O(R^2) (for T = W k*^T this is k* (T + W R), W symmetric).
+        # k* M^-1 k*^T = k* T + T^T R + R^T M^-1 R (for T = W k*^T, k* T + T^T R = k* (T + W R)).
         T4 = T.reshape(Q, D, n, D)
         out = np.einsum("qi,qbia->qba", kq, T4)  # [b, c] = k*_c . T_b
         out += np.einsum("qcm,qbm->qbc", T.reshape(Q, D, -1), R.reshape(Q, D, -1))  # T_c . R_b

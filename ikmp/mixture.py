@@ -9,6 +9,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ._blas import one_thread
 from ._validation import FloatArray, as_inputs, positive
 from .instant import InstantKMP
 from .kmp import KMP, KMPBase
@@ -209,6 +210,7 @@ class MixtureKMP:
         return new
 
     # ------------------------------------------------------------------ desired points
+    @one_thread()
     def add_via_point(
         self, s_bar: ArrayLike, mu_bar: ArrayLike, sigma_bar: ArrayLike | None = None
     ) -> int:
@@ -237,6 +239,7 @@ class MixtureKMP:
             raise failed[0]
         self._via[vid] = point
 
+    @one_thread()
     def move_via_point(self, vid: int, mu_bar: ArrayLike) -> None:
         """Move a desired point's mean in every local model."""
         self._check_id(vid)
@@ -244,6 +247,7 @@ class MixtureKMP:
         self._map(lambda m: m.move_via_point(vid, mu), self.models)
         self._via[vid].mu = mu
 
+    @one_thread()
     def remove_via_point(self, vid: int) -> None:
         """Remove a desired point from every local model."""
         self._check_id(vid)
@@ -256,6 +260,7 @@ class MixtureKMP:
             raise ValueError(f"unknown via-point id {vid!r}")
 
     # ------------------------------------------------------------------ prediction
+    @one_thread()
     def predict(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Fused mean ``(Q, D)`` and covariance ``(Q, D, D)`` of eq. (17)."""
         Sq = as_inputs(s, "s", self.input_dim)
