@@ -527,10 +527,11 @@ class KMPBase:
         R = Kt - self._matvec(lam, T.T).T
         self._cov_residual = max(self._cov_residual, _relative(R, Kt))
         # After the correction below, the error of query q's quadratic form is exactly
-        # R_q^T M^-1 R_q, and since K (x) I is positive semi-definite, M >= lambda blockdiag(Sigma_i):
-        # the error is at most sum_i R_qi^T (lambda Sigma_i)^-1 R_qi, O(n D^3) to evaluate. A query
-        # whose bound is past COV_ERROR_TOL (an ill-conditioned set) takes a refinement step (one
-        # pass over W), at most two; decided per query, so a result does not depend on the batch.
+        # R_q^T M^-1 R_q, and since K (x) I is positive semi-definite, M >= lambda blockdiag(Sigma):
+        # the error is at most sum_i R_qi^T (lambda Sigma_i)^-1 R_qi, O(n D^3) to evaluate. A
+        # query whose bound is past COV_ERROR_TOL (an ill-conditioned set) takes a refinement step
+        # (one pass over W), at most two; decided per query, so a result does not depend on the
+        # batch.
         try:
             P = np.linalg.inv(self._set.sigma) / lam
         except np.linalg.LinAlgError:  # no bound (a singular covariance): refine every query
