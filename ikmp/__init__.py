@@ -12,6 +12,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from ._blas import set_update_threads
 from .instant import InstantKMP
 from .kmp import KMP, KMPBase, NotPositiveDefinite
 from .mixture import MixtureKMP, gaussian_product
@@ -28,6 +29,7 @@ __all__ = [
     "ViaPoint",
     "datasets",
     "gaussian_product",
+    "set_update_threads",
 ]
 __version__ = "0.1.0"
 
