@@ -21,6 +21,10 @@ from scipy.linalg import blas
 from ._blas import process_threads
 from ._validation import FloatArray
 
+#: Contiguous runs of nonzero kernel values past which :meth:`SymmetricInverse.dot_kron_B` reads
+#: every row instead (one strided product per run and output dimension).
+MAX_RUNS = 8
+
 
 class NotPositiveDefinite(ValueError):
     """A matrix that must be positive definite is not, to working precision."""
@@ -68,6 +72,9 @@ class SymmetricInverse:
         self.slack = slack
         self.U = np.empty((self._m, 0))
         self.S = np.empty((0, 0))
+        #: While True, :meth:`add` does not fold (a change that may be undone, see
+        #: ``KMPBase._snapshot``): ``B`` is then only written outside its ``(m, m)`` block.
+        self.hold = False
         # Products B (kq (x) I_D) at some queries, kept up to date by append and delete and
         # dropped by a fold: (queries, kq, TB) with TB of shape (Q, D, m); see KMPBase.
         self.tb: tuple[FloatArray, FloatArray, FloatArray] | None = None
@@ -126,12 +133,24 @@ class SymmetricInverse:
         """The dense part of :meth:`dot_kron`, ``B (kq[q] (x) I_D)``, ``(Q, D, m)``.
 
         With ``m = n D`` and B symmetric, row ``d`` of ``(k (x) I)^T B`` is ``k @ B[d::D]``: one
-        read of ``B`` however many columns ``D``.
+        read of ``B`` however many columns ``D``. Only the rows of the points where some ``kq``
+        is nonzero are read (a kernel row truncated to its support, see
+        :func:`ikmp.instant.kernel_support`), in contiguous runs of points.
         """
         B = self.B
-        out = np.empty((kq.shape[0], D, self._m))
-        for d in range(D):
-            out[:, d, :] = kq @ B[d::D, :]
+        Q, n = kq.shape
+        nz = np.flatnonzero(np.any(kq != 0.0, axis=0))
+        if nz.size == n:
+            runs = [(0, n)]
+        else:
+            cuts = np.flatnonzero(np.diff(nz) > 1) + 1
+            runs = [(int(a[0]), int(a[-1]) + 1) for a in np.split(nz, cuts) if a.size]
+            if len(runs) > MAX_RUNS:  # scattered support: one pass over every row
+                runs = [(0, n)]
+        out = np.zeros((Q, D, self._m))
+        for a, b in runs:
+            for d in range(D):
+                out[:, d, :] += kq[:, a:b] @ B[a * D + d : b * D : D, :]
         return out
 
     def columns(self, j: int, D: int) -> FloatArray:
@@ -155,7 +174,7 @@ class SymmetricInverse:
         S2[r:, r:] = S
         self.U = np.concatenate([self.U, U], axis=1)
         self.S = S2
-        if self.rank > self.max_rank:
+        if self.rank > self.max_rank and not self.hold:
             self.flush()
             return True
         return False
@@ -176,24 +195,33 @@ class SymmetricInverse:
     def append(self, u: FloatArray, Gamma_inv: FloatArray) -> bool:
         """Eq. (15): border ``W`` with ``D`` rows and columns, in place.
 
-        ``[[W + u G u^T, -u G], [-G u^T, G]]`` with ``G = Gamma^-1`` is ``W`` with a zero border
-        plus ``v G v^T``, ``v = [u; -I]``: O(m D) plus the deferred term. Returns True when it
-        folded the correction into ``B``.
+        ``[[W + u G u^T, -u G], [-G u^T, G]]`` with ``G = Gamma^-1``: the border is written into
+        ``B`` (O(m D)) and ``u G u^T`` is deferred, or nothing when ``u`` is zero (a point its
+        kernel truncated away from every other, see :func:`ikmp.instant.kernel_support`).
+        Returns True when it folded the correction into ``B``.
         """
         m, D = u.shape
         m2 = m + D
         if m2 > self._buf.shape[0]:
             self._buf = padded_square(self.B, m2 + self.slack)
-        self._buf[m:m2, :m2] = 0.0
-        self._buf[:m2, m:m2] = 0.0
+        uG = u @ Gamma_inv
+        self._buf[:m, m:m2] = -uG
+        self._buf[m:m2, :m] = -uG.T
+        self._buf[m:m2, m:m2] = Gamma_inv
         self._m = m2
-        if self.tb is not None:  # the new point meets the zero border of B
+        if self.tb is not None:  # the cache's kernel value of the new point is 0: new columns only
             Sq, kq, TB = self.tb
-            kq = np.concatenate([kq, np.zeros((kq.shape[0], 1))], axis=1)
-            self.tb = (Sq, kq, np.concatenate([TB, np.zeros((*TB.shape[:2], D))], axis=2))
+            Q = kq.shape[0]
+            new = (kq @ (-uG).reshape(kq.shape[1], D * D)).reshape(Q, D, D)
+            self.tb = (
+                Sq,
+                np.concatenate([kq, np.zeros((Q, 1))], axis=1),
+                np.concatenate([TB, new], axis=2),
+            )
         self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
-        v = np.concatenate([u, -np.eye(D)], axis=0)
-        return self.add(v, Gamma_inv)
+        if not np.any(u):
+            return False
+        return self.add(np.concatenate([u, np.zeros((D, D))], axis=0), Gamma_inv)
 
     def delete(self, j: int, D: int, w: FloatArray | None = None) -> tuple[FloatArray, bool]:
         """Eq. (12): drop block ``j`` in place; the last block moves into slot ``j``.
@@ -219,7 +247,11 @@ class SymmetricInverse:
         if tb is not None:  # drop point j's terms: B's values only move (swap, shrink)
             TB = tb[2]
             TB -= tb[1][:, j, None, None] * BJ.T[None]
-        folded = self.add(w, -WJJ_inv)
+        # Rows J of W' are dropped below: only the kept rows of w enter the deferred term (none
+        # for a point that nothing else sees, which then costs O(m D)).
+        wk = w.copy()
+        wk[J] = 0.0
+        folded = self.add(wk, -WJJ_inv) if np.any(wk) else False
         if j != last:
             L = slice(last * D, m)
             B = self.B

@@ -40,7 +40,7 @@ from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
 from .kmp import KMPBase, log
 from .reference import ReferenceTrajectory
-from .viapoints import Plan, ViaPoint
+from .viapoints import Plan, ViaPoint, precisions
 
 
 def _kron_T(k: FloatArray, X: FloatArray, D: int) -> FloatArray:
@@ -93,6 +93,34 @@ def append_factors(
     u = W.dot_kron(k[None, :], D)[0].T
     return u, chol_inv(G - _kron_T(k, u, D), "the Schur complement (eq. 15)")
 
+
+def kernel_support(
+    k: FloatArray, precision: FloatArray, sigma_new: FloatArray, lam: float
+) -> FloatArray:
+    """The kernel values ``k`` of a new point with those too small to matter set to zero.
+
+    Far from its inputs the kernel underflows only beyond ``(745 / kh)^0.5``, so an update would
+    read the whole inverse for values like 1e-40. Dropping ``|k_i| <= tau`` makes the updated
+    inverse that of a matrix ``M~`` differing from ``M = K + lambda Sigma`` by a border of norm
+    at most ``sqrt(n) tau``. Since ``M >= lambda blockdiag(Sigma)``, ``||M^-1|| <= 1 / (lambda
+    sigma_min)`` with ``1 / sigma_min <= max_i trace(Sigma_i^-1)`` (the new point's too), and
+    ``tau = TRUNCATION lambda sigma_min / sqrt(n)`` bounds the residual this adds,
+    ``||I - M M~^-1||``, by ~``TRUNCATION``: far below the residual of the inverse itself
+    (1e-10-1e-8 on these problems), which every solve is refined against (with the exact
+    kernel). ``precision``: ``Sigma_i^-1`` of the current points, ``(n, D, D)``.
+    """
+    tr = max(
+        float(np.einsum("iaa->i", precision).max(initial=0.0)),
+        float(np.trace(precisions(sigma_new[None])[0])),
+    )
+    if not (np.isfinite(tr) and tr > 0):
+        return k
+    tau = TRUNCATION * lam / (tr * np.sqrt(k.shape[0]))
+    return np.where(np.abs(k) > tau, k, 0.0)
+
+
+#: Bound on the residual a truncated kernel row adds to the inverse (see :func:`kernel_support`).
+TRUNCATION = 1e-13
 
 SLACK_POINTS = 32
 """Points that can be appended before the inverse's buffer grows (a copy)."""
@@ -168,9 +196,15 @@ class InstantKMP(KMPBase):
 
     def _restore(self, snap: dict[str, Any]) -> None:
         super()._restore(snap)
-        self._Kbuf = self._K  # the copy: room to grow is made again on the next append
+        self._Kbuf = self._K  # a new array: room to grow is made again on the next append
         Bmu, columns, self._ops, self._dirty, self._moved, self._rho0 = snap["instant"]
         self._Bmu, self._columns = Bmu, columns
+
+    def _release(self, snap: dict[str, Any]) -> bool:
+        folded = super()._release(snap)
+        if folded:
+            self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
+        return folded
 
     # ------------------------------------------------------------------ guard
     def residuals(self) -> tuple[float, float]:
@@ -308,16 +342,20 @@ class InstantKMP(KMPBase):
     ) -> None:
         try:  # everything that can fail, before any state changes
             prepared: list[tuple[FloatArray, FloatArray]] = []
+            supports: list[FloatArray] = []
             if plan.kind != "delete":
                 assert plan.s is not None and plan.sigma is not None
                 k = rbf(self._set.s, plan.s[None, :], self.kh)[:, 0]
+                if plan.kind == "replace":
+                    k[j] = 0.0
                 for W, lam in mats:
                     G = np.eye(D) + lam * plan.sigma  # k(s, s) = 1
+                    kt = kernel_support(k, self._set.precision, plan.sigma, lam)
+                    supports.append(kt)
                     if plan.kind == "replace":
-                        k[j] = 0.0
-                        prepared.append(replace_factors(W, j, k, G))
+                        prepared.append(replace_factors(W, j, kt, G))
                     else:
-                        prepared.append(append_factors(W, k, G))
+                        prepared.append(append_factors(W, kt, G))
             else:
                 for W, _ in mats:
                     w = W.columns(j, D)
@@ -336,26 +374,41 @@ class InstantKMP(KMPBase):
         mu = self._set.mu.reshape(-1)
         Wm = self._Wm
         Bmu = self._Bmu
+        folded = False  # whether the mean inverse folded its correction into B
         for W, (X, Y) in zip((m for m, _ in mats), prepared, strict=True):
             if plan.kind == "replace":
-                W.add(X, Y)  # B unchanged unless folded
+                f = W.add(X, Y)  # B unchanged unless folded
             elif plan.kind == "append":
-                W.append(X, Y)  # B gains a zero border
+                f = W.append(X, Y)  # B gains the border of eq. (15)
             else:
-                BJ, _ = W.delete(j, D, X)
-                if W is Wm:  # B loses block J, block `last` moves into J (eq. 9)
+                BJ, f = W.delete(j, D, X)
+                if W is Wm and not f:  # B loses block J, block `last` moves into J (eq. 9)
                     Bmu = Bmu - BJ @ mu_old[J]
                     L = slice(len(Bmu) - D, len(Bmu))
                     Bmu[J] = Bmu[L]
                     Bmu = Bmu[: len(Bmu) - D]
-        if not Wm.rank:  # just folded into B
+            if W is Wm:
+                folded = f
+        if folded:
             Bmu = Wm.B @ mu
         elif plan.kind == "replace":
             Bmu = Bmu + Wm.B_columns(j, D) @ (mu[J] - mu_old[J])
         elif plan.kind == "append":
-            Bmu = np.concatenate([Bmu, np.zeros(D)])
+            uG = prepared[0][0] @ prepared[0][1]  # B's new border is -u Gamma^-1, Gamma^-1
+            mu_new = mu[len(mu_old) :]
+            Bmu = np.concatenate([Bmu - uG @ mu_new, prepared[0][1] @ mu_new - uG.T @ mu_old])
         self._Bmu = Bmu
-        x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
+        if plan.kind == "append":
+            # Block elimination of eq. (15) on the previous (refined) solution: y for the new
+            # point, the old coefficients corrected by u y. Its error is that of u, ~ the
+            # inverse's residual times |u y|: tiny for a point the others barely see (a far local
+            # model of a mixture), where refinement then stops at once (see KMPBase._refine).
+            u, Gamma_inv = prepared[0]
+            assert plan.mu is not None
+            y = Gamma_inv @ (plan.mu - _kron_T(supports[0], self._coef[:, None], D)[:, 0])
+            x = np.concatenate([self._coef - u @ y, y])
+        else:
+            x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
         self._coef = self._refine(Wm, self.lambda_mean, mu, x)
         self._dirty = True
         try:

@@ -108,6 +108,20 @@ def _relative(r: FloatArray, b: FloatArray) -> float:
     return err / scale if scale > 0 else (0.0 if err == 0 else np.inf)
 
 
+#: Componentwise backward error at which a solve is not refined further (LAPACK's
+#: ``xPORFS`` stops at the machine epsilon): the solution is then exact for a matrix and
+#: right-hand side that differ from the true ones by a few units in the last place.
+BACKWARD_EPS = 2 * float(np.finfo(np.float64).eps)
+
+
+def _backward_error(r: FloatArray, Mx_abs: FloatArray, b: FloatArray) -> float:
+    """Oettli-Prager componentwise backward error ``max_i |r_i| / (|M| |x| + |b|)_i``."""
+    den = Mx_abs + np.abs(b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(den > 0, np.abs(r) / den, np.where(r == 0, 0.0, np.inf))
+    return float(np.max(w)) if w.size else 0.0
+
+
 def _ndim(x: Any) -> int:
     """``np.ndim`` that returns -1 for ragged input (as_spd then names the problem)."""
     try:
@@ -304,17 +318,17 @@ class KMPBase:
     def _snapshot(self) -> dict[str, Any]:
         """The model's state before a change that may have to be undone bit-exactly.
 
-        O(N D^2) plus the kernel cache; the inverses are kept by reference with their deferred
-        terms (an update replaces those, it does not write into them), and their dense part is
-        copied only when the next update could fold the correction into it.
+        O(N D^2): the inverses are kept by reference with their deferred terms (an update
+        replaces those and writes only outside the dense part ``B``), and folding the deferred
+        terms into ``B`` is held off until :meth:`_release`; the kernel cache is recomputed on
+        a restore (the same values: the kernel is evaluated elementwise).
         """
         inverses = []
         for W in {id(self._Wm): self._Wm, id(self._Wc): self._Wc}.values():
-            B = W.B.copy() if W.rank + 2 * self.output_dim > W.max_rank else None
-            inverses.append((W, W._buf, W._m, W.U, W.S, B))
+            W.hold = True
+            inverses.append((W, W._buf, W._m, W.U, W.S))
         return {
             "set": self._set.copy(),
-            "K": self._K.copy(),
             "inverses": inverses,
             "Wm": self._Wm,
             "Wc": self._Wc,
@@ -325,15 +339,29 @@ class KMPBase:
     def _restore(self, snap: dict[str, Any]) -> None:
         """Undo every change since :meth:`_snapshot` returned ``snap``."""
         self._set = snap["set"]
-        self._K = snap["K"]
-        for W, buf, m, U, S, B in snap["inverses"]:
+        self._K = rbf(self._set.s, self._set.s, self.kh)
+        for W, buf, m, U, S in snap["inverses"]:
             W._buf, W._m, W.U, W.S = buf, m, U, S
-            if B is not None:
-                W.B[...] = B
+            W.hold = False
             W.tb = None
         self._Wm, self._Wc = snap["Wm"], snap["Wc"]
         self._coef = snap["coef"]
         self._next_id, self.n_refits, self._residual, self._cov_residual = snap["scalars"]
+
+    def _release(self, snap: dict[str, Any]) -> bool:
+        """Keep the changes since :meth:`_snapshot`: fold what was held off.
+
+        Returns True when the mean inverse folded its deferred terms into ``B``.
+        """
+        for W, *_ in snap["inverses"]:
+            W.hold = False
+        folded = False
+        for W in {id(self._Wm): self._Wm, id(self._Wc): self._Wc}.values():
+            W.hold = False
+            if W.rank > W.max_rank:
+                W.flush()
+                folded = folded or W is self._Wm
+        return folded
 
     # ------------------------------------------------------------------ updates (subclasses)
     def _update(self, plan: Plan, point: ViaPoint | None) -> None:
@@ -402,15 +430,19 @@ class KMPBase:
             ) from None
 
     # ------------------------------------------------------------------ exact products
-    def _matvec(self, lam: float, X: FloatArray) -> FloatArray:
+    def _matvec(self, lam: float, X: FloatArray, absolute: bool = False) -> FloatArray:
         """``(K + lambda Sigma) X`` from the kernel cache, for X of shape (n D,) or (n D, m).
 
-        O(n^2 D m); the dense ``(n D)^2`` matrix is never formed.
+        O(n^2 D m); the dense ``(n D)^2`` matrix is never formed. ``absolute``: ``|M| |X|``
+        instead (the kernel is non-negative, so ``|K| = K``).
         """
         n, D = self._set.n, self.output_dim
         Xr = X.reshape(n, D, -1)
+        sigma = self._set.sigma
+        if absolute:
+            Xr, sigma = np.abs(Xr), np.abs(sigma)
         out = (self._K @ Xr.reshape(n, -1)).reshape(Xr.shape)
-        out += lam * np.einsum("iab,ibm->iam", self._set.sigma, Xr)
+        out += lam * np.einsum("iab,ibm->iam", sigma, Xr)
         return out.reshape(X.shape)
 
     def _refine(self, W: SymmetricInverse, lam: float, b: FloatArray, x: FloatArray) -> FloatArray:
@@ -424,6 +456,8 @@ class KMPBase:
         """
         r = b - self._matvec(lam, x)
         self._residual = _relative(r, b)
+        if _backward_error(r, self._matvec(lam, x, absolute=True), b) <= BACKWARD_EPS:
+            return x  # as accurate as refinement can make it (LAPACK's xPORFS stopping rule)
         x = x + W.dot(r)
         # Ill-conditioned set: refinement converges with rate ~ the residual; two more steps
         # bring the solution to the accuracy of a direct solve.
@@ -533,10 +567,7 @@ class KMPBase:
         # query whose bound is past COV_ERROR_TOL (an ill-conditioned set) takes a refinement step
         # (one pass over W), at most two; decided per query, so a result does not depend on the
         # batch.
-        try:
-            P = np.linalg.inv(self._set.sigma) / lam
-        except np.linalg.LinAlgError:  # no bound (a singular covariance): refine every query
-            P = np.full((n, D, D), np.nan)
+        P = self._set.precision / lam  # NaN where a covariance is singular: refine
         ill = np.arange(Q)
         for _ in range(2):
             Ri = R.reshape(Q, D, n, D)[ill]

@@ -72,6 +72,21 @@ def default_zeta(s: FloatArray) -> float:
     return 0.5 * float(d.min()) if d.size else np.inf
 
 
+def precisions(sigma: FloatArray) -> FloatArray:
+    """``Sigma_i^-1`` for covariances ``(n, D, D)`` (NaN where one is singular to working
+    precision: every bound computed from it then fails, and the caller takes the safe path)."""
+    try:
+        return np.linalg.inv(sigma)
+    except np.linalg.LinAlgError:
+        out = np.full(sigma.shape, np.nan)
+        for i, S in enumerate(sigma):
+            try:
+                out[i] = np.linalg.inv(S)
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
 class ActiveSet:
     """The current reference ``L`` after the desired points, with undo information.
 
@@ -81,6 +96,9 @@ class ActiveSet:
     zeta : float
         Distance threshold of eq. (5): a desired point replaces the nearest current point when
         strictly closer than ``zeta`` (Euclidean distance of inputs), otherwise it is appended.
+
+    ``s``, ``mu``, ``sigma`` are the points in slot order, ``precision`` the inverses of
+    ``sigma`` (kept with them: the error bounds of :mod:`ikmp.kmp` and :mod:`ikmp.instant`).
     """
 
     def __init__(self, ref: ReferenceTrajectory, zeta: float) -> None:
@@ -89,6 +107,7 @@ class ActiveSet:
         self.s = np.array(ref.s)
         self.mu = np.array(ref.mu)
         self.sigma = np.array(ref.sigma)
+        self.precision = precisions(self.sigma)
         # Stack entries: ("ref", index into ref) or ("via", id). Each stack is an immutable tuple
         # (replaced, never modified), so a copy of the set is a shallow copy of this list.
         self.stacks: list[tuple[tuple[str, int], ...]] = [
@@ -102,6 +121,7 @@ class ActiveSet:
         new = ActiveSet.__new__(ActiveSet)
         new.ref, new.zeta = self.ref, self.zeta
         new.s, new.mu, new.sigma = self.s.copy(), self.mu.copy(), self.sigma.copy()
+        new.precision = self.precision.copy()
         new.stacks = list(self.stacks)
         new.via = {k: ViaPoint(v.s, v.mu, v.sigma) for k, v in self.via.items()}
         new.slot_of = dict(self.slot_of)
@@ -155,6 +175,7 @@ class ActiveSet:
             self.s[plan.slot] = plan.s
             self.mu[plan.slot] = plan.mu
             self.sigma[plan.slot] = plan.sigma
+            self.precision[plan.slot] = precisions(plan.sigma[None])[0]
             if plan.op == "add":
                 self.stacks[plan.slot] += (("via", vid),)
                 self.slot_of[vid] = plan.slot
@@ -163,17 +184,20 @@ class ActiveSet:
             self.s = np.concatenate([self.s, plan.s[None]])
             self.mu = np.concatenate([self.mu, plan.mu[None]])
             self.sigma = np.concatenate([self.sigma, plan.sigma[None]])
+            self.precision = np.concatenate([self.precision, precisions(plan.sigma[None])])
             self.stacks.append((("via", vid),))
             self.slot_of[vid] = plan.slot
         elif plan.kind == "delete":
             j, last = plan.slot, self.n - 1
             if j != last:
                 self.s[j], self.mu[j], self.sigma[j] = self.s[last], self.mu[last], self.sigma[last]
+                self.precision[j] = self.precision[last]
                 self.stacks[j] = self.stacks[last]
                 for kind, i in self.stacks[j]:
                     if kind == "via":
                         self.slot_of[i] = j
             self.s, self.mu, self.sigma = self.s[:last], self.mu[:last], self.sigma[:last]
+            self.precision = self.precision[:last]
             self.stacks.pop()
         if plan.op == "remove":
             if plan.kind != "delete":
