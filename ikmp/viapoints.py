@@ -76,7 +76,7 @@ def precisions(sigma: FloatArray) -> FloatArray:
     """``Sigma_i^-1`` for covariances ``(n, D, D)`` (NaN where one is singular to working
     precision: every bound computed from it then fails, and the caller takes the safe path)."""
     try:
-        return np.linalg.inv(sigma)
+        return np.asarray(np.linalg.inv(sigma), dtype=np.float64)
     except np.linalg.LinAlgError:
         out = np.full(sigma.shape, np.nan)
         for i, S in enumerate(sigma):
