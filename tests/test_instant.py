@@ -221,3 +221,34 @@ def test_ill_conditioned_update_matches_direct_solve(caplog: pytest.LogCaptureFi
     assert any("refit" in r.getMessage() for r in caplog.records)
     log = check_models({"iKMP": m}, truth, p, rng, 3, extra)
     _assert_log(log, {"iKMP"})
+
+
+# ----------------------------------------------------------------------------- truncated kernels
+@pytest.mark.parametrize(("input_dim", "kh"), [(1, 20.0), (7, 8.0)])
+def test_narrow_kernel_truncated_updates_equal_direct_solve(
+    monkeypatch: pytest.MonkeyPatch, input_dim: int, kh: float
+) -> None:
+    """A kernel narrow against the inputs' span: the updates drop the kernel values below the
+    truncation bound (ikmp.instant.kernel_support), decoupled appends and deletions take the
+    O(N D) paths, refinement stops early; the predictions still equal the direct solve."""
+    import ikmp.instant as instant
+
+    dropped: list[int] = []
+    orig = instant.kernel_support
+
+    def spy(k, precision, sigma_new, lam):  # type: ignore[no-untyped-def]
+        out = orig(k, precision, sigma_new, lam)
+        dropped.append(int(np.count_nonzero(k) - np.count_nonzero(out)))
+        return out
+
+    monkeypatch.setattr(instant, "kernel_support", spy)
+    p = Params(kh=kh, lambda_mean=1.0, lambda_cov=0.5)
+    log, counts, models = _sequence(60, input_dim, 3, p, 600, 100, seed=40 + input_dim)
+    _assert_log(log, {"iKMP", "KMP"})
+    assert sum(d > 0 for d in dropped) > 0.3 * len(dropped), "truncation was not exercised"
+    # The inverses themselves, not only the refined predictions, are accurate (measured ~1e-9:
+    # sigma_bar = 1e-9 I points; a wrong border or a loose truncation shows here).
+    assert max(models["iKMP"].residuals()) < 1e-7  # type: ignore[attr-defined]
+    assert models["iKMP"].n_refits <= 3  # type: ignore[attr-defined]  # the build, and the guard
+    for kind in KINDS:
+        assert counts.get(kind, 0) >= 5, (kind, counts)

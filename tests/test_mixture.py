@@ -231,3 +231,36 @@ def test_bad_division_or_local(key: str, value: str) -> None:
     _, _, _, _, ref = _problem(20, 1, 2, seed=28)
     with pytest.raises(ValueError, match=key):
         ikmp.MixtureKMP(ref, n_models=2, kh=1.0, **{key: value})  # type: ignore[arg-type]
+
+
+def test_mixture_narrow_kernel_equals_product_of_local_direct_solves(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """kh = 20 on a 5 s reference: a desired point is decoupled (truncated kernel) from the far
+    local models, which take the O(N D) append and deletion paths and skip refinement."""
+    from ikmp._inverse import SymmetricInverse
+
+    coupled: list[bool] = []
+    orig = SymmetricInverse.append
+
+    def spy(self, u, Gamma_inv):  # type: ignore[no-untyped-def]
+        coupled.append(bool(np.any(u)))
+        return orig(self, u, Gamma_inv)
+
+    monkeypatch.setattr(SymmetricInverse, "append", spy)
+    n, M = 60, 4
+    p = Params(kh=20.0, lambda_mean=1.0, lambda_cov=0.5, alpha=1.0)
+    rng, s, mu, sig, ref = _problem(n, 1, 3, seed=23)
+    mix = ikmp.MixtureKMP(ref, n_models=M, **p.kwargs())
+    segs = _segments(mix, n, "uniform", M)
+    truths = [Eq5Model(s[g], mu[g], sig[g], half_min_spacing(s)) for g in segs]
+    gen = OpGenerator(s, mu, truths, rng)
+    check = _checker(mix, truths, s, p, rng)
+    log = run_sequence({"MiKMP": mix}, truths[0], gen, p, 300, 50, rng, check)
+    bad = [f"op {c.n_ops}: {c.comparison}" for c in log if not c.comparison.ok]
+    assert not bad, "\n".join(bad)
+    assert coupled.count(False) >= 20 and coupled.count(True) >= 20, coupled.count(False)
+    assert max(max(m.residuals()) for m in mix.models) < 1e-7  # type: ignore[attr-defined]
+    assert mix.n_refits <= 3 * M, mix.n_refits  # the builds, and the guard now and then
+    for kind in ("replace_ref", "append", "restore", "delete"):
+        assert gen.counts.get(kind, 0) >= 5, (kind, gen.counts)
