@@ -8,9 +8,10 @@ time it is applied differs, so a stream of updates costs one read of ``B`` each 
 and a write.
 
 ``B`` is the leading ``(m, m)`` block of a larger buffer, so that a point can be appended (eq. 15)
-or deleted (eq. 12) without copying the matrix: the bordered inverse of eq. (15) is ``B`` with a
-zero border plus a rank-``D`` term, and a deletion is a rank-``D`` downdate followed by a swap of
-two block rows and columns.
+or deleted (eq. 12) without copying the matrix: the bordered inverse of eq. (15) is ``B`` with its
+new border written in plus a rank-``D`` term, and a deletion is a rank-``D`` downdate followed by a
+swap of two block rows and columns. Neither term is needed for a point no other point sees (its
+kernel row truncated to zero, see :func:`ikmp.instant.kernel_support`): such updates cost O(m D).
 """
 
 from __future__ import annotations
@@ -209,17 +210,20 @@ class SymmetricInverse:
         self._buf[m:m2, :m] = -uG.T
         self._buf[m:m2, m:m2] = Gamma_inv
         self._m = m2
-        if self.tb is not None:  # the cache's kernel value of the new point is 0: new columns only
-            Sq, kq, TB = self.tb
-            Q = kq.shape[0]
-            new = (kq @ (-uG).reshape(kq.shape[1], D * D)).reshape(Q, D, D)
-            self.tb = (
-                Sq,
-                np.concatenate([kq, np.zeros((Q, 1))], axis=1),
-                np.concatenate([TB, new], axis=2),
-            )
+        coupled = bool(np.any(u))
+        if self.tb is not None:
+            if coupled:  # recomputed by the next prediction (so its bits do not depend on when)
+                self.tb = None
+            else:  # B's new columns are zero, and the cache's kernel value of the new point is 0
+                Sq, kq, TB = self.tb
+                Q = kq.shape[0]
+                self.tb = (
+                    Sq,
+                    np.concatenate([kq, np.zeros((Q, 1))], axis=1),
+                    np.concatenate([TB, np.zeros((Q, D, D))], axis=2),
+                )
         self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
-        if not np.any(u):
+        if not coupled:
             return False
         return self.add(np.concatenate([u, np.zeros((D, D))], axis=0), Gamma_inv)
 
