@@ -143,6 +143,8 @@ class SymmetricInverse:
         nz = np.flatnonzero(np.any(kq != 0.0, axis=0))
         if nz.size == n:
             runs = [(0, n)]
+        elif nz.size and nz[-1] - nz[0] + 1 == nz.size:  # one run (time inputs)
+            runs = [(int(nz[0]), int(nz[-1]) + 1)]
         else:
             cuts = np.flatnonzero(np.diff(nz) > 1) + 1
             runs = [(int(a[0]), int(a[-1]) + 1) for a in np.split(nz, cuts) if a.size]

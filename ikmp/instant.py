@@ -46,7 +46,7 @@ from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
 from .kmp import KMPBase, log
 from .reference import ReferenceTrajectory
-from .viapoints import Plan, ViaPoint, precisions
+from .viapoints import Plan, ViaPoint
 
 
 def _kron_T(k: FloatArray, X: FloatArray, D: int) -> FloatArray:
@@ -115,10 +115,11 @@ def kernel_support(
     (1e-10-1e-8 on these problems), which every solve is refined against (with the exact
     kernel). ``precision``: ``Sigma_i^-1`` of the current points, ``(n, D, D)``.
     """
-    tr = max(
-        float(np.einsum("iaa->i", precision).max(initial=0.0)),
-        float(np.trace(precisions(sigma_new[None])[0])),
-    )
+    try:
+        tr_new = float(np.trace(np.linalg.inv(sigma_new)))
+    except np.linalg.LinAlgError:
+        return k
+    tr = max(float(np.einsum("iaa->i", precision).max(initial=0.0)), tr_new)
     if not (np.isfinite(tr) and tr > 0):
         return k
     tau = TRUNCATION * lam / (tr * np.sqrt(k.shape[0]))
@@ -415,7 +416,7 @@ class InstantKMP(KMPBase):
             x = np.concatenate([self._coef - u @ y, y])
         else:
             x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
-        self._coef = self._refine(Wm, self.lambda_mean, mu, x)
+        self._coef = self._refine(Wm, self.lambda_mean, mu, x, may_stop=plan.kind == "append")
         self._dirty = True
         try:
             if not (np.all(np.isfinite(self._coef)) and np.isfinite(self._residual)):

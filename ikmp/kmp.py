@@ -445,18 +445,22 @@ class KMPBase:
         out += lam * np.einsum("iab,ibm->iam", sigma, Xr)
         return out.reshape(X.shape)
 
-    def _refine(self, W: SymmetricInverse, lam: float, b: FloatArray, x: FloatArray) -> FloatArray:
+    def _refine(
+        self, W: SymmetricInverse, lam: float, b: FloatArray, x: FloatArray, may_stop: bool = False
+    ) -> FloatArray:
         """One step of iterative refinement of ``x ~ (K + lambda Sigma)^-1 b`` with the inverse W.
 
         The residual is computed with the exact matrix, so the refined solution is as accurate as a
         direct Cholesky solve even where the inverse has drifted or the point set is
         ill-conditioned (tiny ``sigma_bar``). Cost: one pass over W plus O(n^2 D). The relative
         residual before refinement, ``max|b - M x| / max|b|``, is kept in ``_residual``: it
-        measures how well W inverts M on this right-hand side.
+        measures how well W inverts M on this right-hand side. ``may_stop``: ``x`` may already be
+        accurate (not a plain product with W); it is returned as is when its componentwise
+        backward error is at the rounding level.
         """
         r = b - self._matvec(lam, x)
         self._residual = _relative(r, b)
-        if _backward_error(r, self._matvec(lam, x, absolute=True), b) <= BACKWARD_EPS:
+        if may_stop and _backward_error(r, self._matvec(lam, x, absolute=True), b) <= BACKWARD_EPS:
             return x  # as accurate as refinement can make it (LAPACK's xPORFS stopping rule)
         x = x + W.dot(r)
         # Ill-conditioned set: refinement converges with rate ~ the residual; two more steps
