@@ -374,10 +374,13 @@ class Session:
         recorded = [rec]
         if a.get("opening", True):
             try:
-                self.refresh(full=False)
+                # Predicted after every step, as a replay of the recorded steps does: the models
+                # cache products with their last queries, so the same calls give the same bits.
+                self.refresh()
                 for sub in task.opening():
                     _, r = getattr(self, f"_do_{sub['type']}")(sub)
                     recorded += r
+                    self.refresh()
             except Exception:
                 self.__dict__.update(old)
                 raise

@@ -213,17 +213,18 @@ class SymmetricInverse:
         self._buf[m:m2, m:m2] = Gamma_inv
         self._m = m2
         coupled = bool(np.any(u))
-        if self.tb is not None:
-            if coupled:  # recomputed by the next prediction (so its bits do not depend on when)
-                self.tb = None
-            else:  # B's new columns are zero, and the cache's kernel value of the new point is 0
-                Sq, kq, TB = self.tb
-                Q = kq.shape[0]
-                self.tb = (
-                    Sq,
-                    np.concatenate([kq, np.zeros((Q, 1))], axis=1),
-                    np.concatenate([TB, np.zeros((Q, D, D))], axis=2),
-                )
+        if self.tb is not None:  # the cache's kernel value of the new point is 0: new columns
+            Sq, kq, TB = self.tb
+            Q = kq.shape[0]
+            if coupled:
+                new = (kq @ (-uG).reshape(kq.shape[1], D * D)).reshape(Q, D, D)
+            else:
+                new = np.zeros((Q, D, D))
+            self.tb = (
+                Sq,
+                np.concatenate([kq, np.zeros((Q, 1))], axis=1),
+                np.concatenate([TB, new], axis=2),
+            )
         self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
         if not coupled:
             return False

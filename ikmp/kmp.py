@@ -572,8 +572,15 @@ class KMPBase:
         # (one pass over W), at most two; decided per query, so a result does not depend on the
         # batch.
         P = self._set.precision / lam  # NaN where a covariance is singular: refine
+        trP = np.einsum("iaa->i", P)
         ill = np.arange(Q)
         for _ in range(2):
+            Ri = R.reshape(Q, D, n, D)[ill]
+            # First the looser sum_i trace(P_i) |R_qi|^2 (a few flops a value), then the bound
+            # itself for the queries that one does not clear.
+            ill = ill[~(((Ri * Ri).sum(axis=3) @ trP).max(axis=1) <= COV_ERROR_TOL)]
+            if not ill.size:
+                break
             Ri = R.reshape(Q, D, n, D)[ill]
             bound = np.einsum("qbia,iac,qbic->qb", Ri, P, Ri, optimize=True).max(axis=1)
             ill = ill[~(bound <= COV_ERROR_TOL)]
