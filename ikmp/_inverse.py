@@ -17,7 +17,7 @@ kernel row truncated to zero, see :func:`ikmp.instant.kernel_support`): such upd
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import blas
+from scipy.linalg import blas, lapack
 
 from ._blas import process_threads
 from ._validation import FloatArray
@@ -32,14 +32,19 @@ class NotPositiveDefinite(ValueError):
 
 
 def chol_inv(M: FloatArray, what: str) -> FloatArray:
-    """Inverse of a small SPD block through Cholesky; raises :class:`NotPositiveDefinite`."""
+    """Inverse of a small SPD block through Cholesky (LAPACK ``potrf`` + ``potri``, no numpy
+    linalg wrapper: these are D x D and called several times an update); raises
+    :class:`NotPositiveDefinite`."""
     M = 0.5 * (M + M.T)
-    try:
-        L = np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        raise NotPositiveDefinite(f"{what} is not positive definite") from None
-    Li = np.linalg.inv(L)
-    return Li.T @ Li
+    if not np.all(np.isfinite(M)):
+        raise NotPositiveDefinite(f"{what} is not positive definite (not finite)")
+    c, info = lapack.dpotrf(M, lower=1)
+    if info != 0:
+        raise NotPositiveDefinite(f"{what} is not positive definite")
+    inv, info = lapack.dpotri(c, lower=1)
+    if info != 0:
+        raise NotPositiveDefinite(f"{what} is not positive definite")
+    return np.tril(inv) + np.tril(inv, -1).T
 
 
 def padded_square(A: FloatArray, cap: int) -> FloatArray:

@@ -46,7 +46,7 @@ from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
 from .kmp import KMPBase, log
 from .reference import ReferenceTrajectory
-from .viapoints import Plan, ViaPoint
+from .viapoints import Plan, ViaPoint, precisions
 
 
 def _kron_T(k: FloatArray, X: FloatArray, D: int) -> FloatArray:
@@ -100,29 +100,22 @@ def append_factors(
     return u, chol_inv(G - _kron_T(k, u, D), "the Schur complement (eq. 15)")
 
 
-def kernel_support(
-    k: FloatArray, precision: FloatArray, sigma_new: FloatArray, lam: float
-) -> FloatArray:
+def kernel_support(k: FloatArray, max_trace: float, lam: float) -> FloatArray:
     """The kernel values ``k`` of a new point with those too small to matter set to zero.
 
     Far from its inputs the kernel underflows only beyond ``(745 / kh)^0.5``, so an update would
     read the whole inverse for values like 1e-40. Dropping ``|k_i| <= tau`` makes the updated
     inverse that of a matrix ``M~`` differing from ``M = K + lambda Sigma`` by a border of norm
     at most ``sqrt(n) tau``. Since ``M >= lambda blockdiag(Sigma)``, ``||M^-1|| <= 1 / (lambda
-    sigma_min)`` with ``1 / sigma_min <= max_i trace(Sigma_i^-1)`` (the new point's too), and
-    ``tau = TRUNCATION lambda sigma_min / sqrt(n)`` bounds the residual this adds,
-    ``||I - M M~^-1||``, by ~``TRUNCATION``: far below the residual of the inverse itself
-    (1e-10-1e-8 on these problems), which every solve is refined against (with the exact
-    kernel). ``precision``: ``Sigma_i^-1`` of the current points, ``(n, D, D)``.
+    sigma_min)`` with ``1 / sigma_min <= max_trace = max_i trace(Sigma_i^-1)`` (over the current
+    points and the new one), and ``tau = TRUNCATION lambda sigma_min / sqrt(n)`` bounds the
+    residual this adds, ``||I - M M~^-1||``, by ~``TRUNCATION``: far below the residual of the
+    inverse itself (1e-10-1e-8 on these problems), which every solve is refined against (with
+    the exact kernel).
     """
-    try:
-        tr_new = float(np.trace(np.linalg.inv(sigma_new)))
-    except np.linalg.LinAlgError:
+    if not (np.isfinite(max_trace) and max_trace > 0):
         return k
-    tr = max(float(np.einsum("iaa->i", precision).max(initial=0.0)), tr_new)
-    if not (np.isfinite(tr) and tr > 0):
-        return k
-    tau = TRUNCATION * lam / (tr * np.sqrt(k.shape[0]))
+    tau = TRUNCATION * lam / (max_trace * np.sqrt(k.shape[0]))
     return np.where(np.abs(k) > tau, k, 0.0)
 
 
@@ -355,9 +348,13 @@ class InstantKMP(KMPBase):
                 k = rbf(self._set.s, plan.s[None, :], self.kh)[:, 0]
                 if plan.kind == "replace":
                     k[j] = 0.0
+                max_trace = max(
+                    float(np.einsum("iaa->i", self._set.precision).max(initial=0.0)),
+                    float(np.trace(precisions(plan.sigma[None])[0])),
+                )
                 for W, lam in mats:
                     G = np.eye(D) + lam * plan.sigma  # k(s, s) = 1
-                    kt = kernel_support(k, self._set.precision, plan.sigma, lam)
+                    kt = kernel_support(k, max_trace, lam)
                     supports.append(kt)
                     if plan.kind == "replace":
                         prepared.append(replace_factors(W, j, kt, G))

@@ -236,8 +236,8 @@ def test_narrow_kernel_truncated_updates_equal_direct_solve(
     dropped: list[int] = []
     orig = instant.kernel_support
 
-    def spy(k, precision, sigma_new, lam):  # type: ignore[no-untyped-def]
-        out = orig(k, precision, sigma_new, lam)
+    def spy(k, max_trace, lam):  # type: ignore[no-untyped-def]
+        out = orig(k, max_trace, lam)
         dropped.append(int(np.count_nonzero(k) - np.count_nonzero(out)))
         return out
 
