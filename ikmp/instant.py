@@ -14,7 +14,7 @@ problem is ill-conditioned (a smooth kernel and ``sigma_bar = 1e-9 I``): removin
 subtracts two huge terms. Every solve through the inverse is therefore refined against the exact
 ``K + lambda Sigma`` (a product with the cached N x N scalar kernel matrix, never the dense
 matrix), which brings predictions to the accuracy of a direct solve: one step, none when the
-componentwise backward error is already at the rounding level (LAPACK's stopping rule; an append
+normwise backward error is already at the rounding level (that of a Cholesky solve; an append
 solved by block elimination on the previous solution, for a point the others barely see), more
 for an ill-conditioned set (see :mod:`ikmp.kmp`). Because the inverse only has to precondition
 refinement, kernel values of a new point too small to matter are dropped
