@@ -252,59 +252,44 @@ def _errors(model: Any, st: Setting) -> dict[str, Any]:
     }
 
 
-def run_method(method: str, settings: list[Setting], repeats: int) -> dict[str, Any]:
-    """Time one method on every setting (samples pooled) and measure its errors."""
-    upd: list[float] = []
-    mov: list[float] = []
-    p1: list[float] = []
-    pn: list[float] = []
-    errors: dict[str, Any] = {}
-    extra: dict[str, Any] = {}
-    for st in settings:
-        model: Any = None
-        for _ in range(repeats):
-            if model is not None and hasattr(model, "close"):
-                model.close()
-            model = make_model(method, st)
-            ids = []
-            for ev in st.events:
-                with stopwatch() as sw:
-                    got = [model.add_via_point(s, mu, SIGMA_BAR) for s, mu in ev]
-                upd.append(sw.elapsed)
-                ids.extend(got)
-            mu0 = st.points[0][1]
-            delta = 0.02 * st.scale * np.ones_like(mu0) / np.sqrt(mu0.size)
-            for target in (mu0 + delta, mu0):
-                with stopwatch() as sw:
-                    model.move_via_point(ids[0], target)
-                mov.append(sw.elapsed)
-            q1 = st.ref.s[len(st.ref.s) // 3][None, :]
-            for _ in range(5):
-                with stopwatch() as sw:
-                    model.predict(q1)
-                p1.append(sw.elapsed)
-            with stopwatch() as sw:
-                model.predict(st.ref.s)
-            pn.append(sw.elapsed)
-        errors[st.name] = _errors(model, st)
-        if method == "NS-KMP" and model.last_result is not None:
-            extra[st.name] = {
-                "optimiser_iterations": int(model.last_result.nit),
-                "optimiser_success": bool(model.last_result.success),
-                "search_range": model.search_range,
-            }
-        if hasattr(model, "n_refits"):
-            extra.setdefault(st.name, {})["n_refits"] = int(model.n_refits)
-        if hasattr(model, "close"):
-            model.close()
-    return {
-        "update": stats(upd),
-        "move": stats(mov),
-        "predict_1": stats(p1),
-        "predict_N": stats(pn),
-        "errors": errors,
-        "extra": extra,
-    }
+def _time_once(method: str, st: Setting, samples: dict[str, list[float]]) -> Any:
+    """One repetition of ``method`` on ``st`` (a fresh model); appends to ``samples`` and
+    returns the model."""
+    model = make_model(method, st)
+    ids = []
+    for ev in st.events:
+        with stopwatch() as sw:
+            got = [model.add_via_point(s, mu, SIGMA_BAR) for s, mu in ev]
+        samples["update"].append(sw.elapsed)
+        ids.extend(got)
+    mu0 = st.points[0][1]
+    delta = 0.02 * st.scale * np.ones_like(mu0) / np.sqrt(mu0.size)
+    for target in (mu0 + delta, mu0):
+        with stopwatch() as sw:
+            model.move_via_point(ids[0], target)
+        samples["move"].append(sw.elapsed)
+    q1 = st.ref.s[len(st.ref.s) // 3][None, :]
+    for _ in range(5):
+        with stopwatch() as sw:
+            model.predict(q1)
+        samples["predict_1"].append(sw.elapsed)
+    with stopwatch() as sw:
+        model.predict(st.ref.s)
+    samples["predict_N"].append(sw.elapsed)
+    return model
+
+
+def _finish(method: str, model: Any, st: Setting, errors: dict, extra: dict) -> None:
+    """Errors and counters of the last repetition's model, then close it."""
+    errors[st.name] = _errors(model, st)
+    if method == "NS-KMP" and model.last_result is not None:
+        extra[st.name] = {
+            "optimiser_iterations": int(model.last_result.nit),
+            "optimiser_success": bool(model.last_result.success),
+            "search_range": model.search_range,
+        }
+    if hasattr(model, "n_refits"):
+        extra.setdefault(st.name, {})["n_refits"] = int(model.n_refits)
 
 
 def run_task(
@@ -314,18 +299,41 @@ def run_task(
     repeats: int,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run ``methods`` on ``settings`` (one paper table); returns the result dictionary."""
-    results: dict[str, Any] = {}
+    """Run ``methods`` on ``settings`` (one paper table); returns the result dictionary.
+
+    Interleaved: every repetition times each method once on each setting, so a change in the
+    machine's load affects all methods alike and the ratios stay comparable.
+    """
     skipped: dict[str, str] = {}
-    bar = Progress(len(methods), task, enabled=progress)
+    run = []
     for method in methods:
         if method == "ProMP" and any(st.promp_demos is None for st in settings):
             skipped[method] = "time input only (the input here is a 7-D pose)"
-            bar.step(method)
-            continue
-        results[method] = run_method(method, settings, repeats)
-        bar.step(method)
+        else:
+            run.append(method)
+    keys = ("update", "move", "predict_1", "predict_N")
+    samples = {m: {k: [] for k in keys} for m in run}  # type: dict[str, dict[str, list[float]]]
+    errors: dict[str, dict[str, Any]] = {m: {} for m in run}
+    extra: dict[str, dict[str, Any]] = {m: {} for m in run}
+    bar = Progress(repeats, task, enabled=progress)
+    for rep in range(repeats):
+        for st in settings:
+            for method in run:
+                model = _time_once(method, st, samples[method])
+                if rep == repeats - 1:
+                    _finish(method, model, st, errors[method], extra[method])
+                if hasattr(model, "close"):
+                    model.close()
+        bar.step(f"repetition {rep + 1}")
     bar.close()
+    results: dict[str, Any] = {
+        m: {
+            **{k: stats(samples[m][k]) for k in keys},
+            "errors": errors[m],
+            "extra": extra[m],
+        }
+        for m in run
+    }
     kmp = results.get("KMP")
     for r in results.values():
         r["update_speedup_vs_KMP"] = ratio(kmp["update"], r["update"]) if kmp else None
