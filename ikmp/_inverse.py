@@ -41,10 +41,12 @@ def chol_inv(M: FloatArray, what: str) -> FloatArray:
     c, info = lapack.dpotrf(M, lower=1)
     if info != 0:
         raise NotPositiveDefinite(f"{what} is not positive definite")
-    inv, info = lapack.dpotri(c, lower=1)
+    inv, info = lapack.dpotri(c, lower=1)  # the lower triangle; the upper is potrf's zeros
     if info != 0:
         raise NotPositiveDefinite(f"{what} is not positive definite")
-    return np.tril(inv) + np.tril(inv, -1).T
+    out: FloatArray = inv + inv.T
+    out[np.diag_indices_from(out)] *= 0.5
+    return out
 
 
 def padded_square(A: FloatArray, cap: int) -> FloatArray:
@@ -148,7 +150,8 @@ class SymmetricInverse:
         nz = np.flatnonzero(np.any(kq != 0.0, axis=0))
         if nz.size == n:
             runs = [(0, n)]
-        elif nz.size and nz[-1] - nz[0] + 1 == nz.size:  # one run (time inputs)
+        elif nz.size and 4 * (nz[-1] + 1 - nz[0]) <= 5 * nz.size:
+            # One run (time inputs; a replaced slot's zero inside): its few zero rows add 0.
             runs = [(int(nz[0]), int(nz[-1]) + 1)]
         else:
             cuts = np.flatnonzero(np.diff(nz) > 1) + 1

@@ -230,7 +230,9 @@ class InstantKMP(KMPBase):
 
     def _refit(self) -> None:
         super()._refit()
-        self._Kbuf = self._K
+        n = self._K.shape[0]  # room for SLACK_POINTS appends, as in the inverses' buffers
+        self._Kbuf = padded_square(self._K, n + SLACK_POINTS)
+        self._K = self._Kbuf[:n, :n]
         self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
         self._columns.clear()
         self._rho0 = self.residuals()
