@@ -16,6 +16,8 @@ kernel row truncated to zero, see :func:`ikmp.instant.kernel_support`): such upd
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.linalg import blas, lapack
 
@@ -36,7 +38,7 @@ def chol_inv(M: FloatArray, what: str) -> FloatArray:
     linalg wrapper: these are D x D and called several times an update); raises
     :class:`NotPositiveDefinite`."""
     M = 0.5 * (M + M.T)
-    if not np.all(np.isfinite(M)):
+    if not math.isfinite(float(np.abs(M).sum())):  # one reduction: NaN or inf somewhere
         raise NotPositiveDefinite(f"{what} is not positive definite (not finite)")
     c, info = lapack.dpotrf(M, lower=1)
     if info != 0:
@@ -45,7 +47,7 @@ def chol_inv(M: FloatArray, what: str) -> FloatArray:
     if info != 0:
         raise NotPositiveDefinite(f"{what} is not positive definite")
     out: FloatArray = inv + inv.T
-    out[np.diag_indices_from(out)] *= 0.5
+    out.flat[:: out.shape[0] + 1] *= 0.5  # the diagonal was added twice
     return out
 
 

@@ -345,14 +345,16 @@ class InstantKMP(KMPBase):
         try:  # everything that can fail, before any state changes
             prepared: list[tuple[FloatArray, FloatArray]] = []
             supports: list[FloatArray] = []
+            P_new: FloatArray | None = None
             if plan.kind != "delete":
                 assert plan.s is not None and plan.sigma is not None
                 k = rbf(self._set.s, plan.s[None, :], self.kh)[:, 0]
                 if plan.kind == "replace":
                     k[j] = 0.0
+                P_new = precisions(plan.sigma[None])
                 max_trace = max(
                     float(np.einsum("iaa->i", self._set.precision).max(initial=0.0)),
-                    float(np.trace(precisions(plan.sigma[None])[0])),
+                    float(np.trace(P_new[0])),
                 )
                 for W, lam in mats:
                     G = np.eye(D) + lam * plan.sigma  # k(s, s) = 1
@@ -375,7 +377,7 @@ class InstantKMP(KMPBase):
         mu_old = self._set.mu.reshape(-1).copy()
         backup = self._set.copy()
         self._kernel_update(plan)
-        self._set.commit(plan, point)
+        self._set.commit(plan, point, None if plan.kind == "delete" else P_new)
         self._columns.clear()
         mu = self._set.mu.reshape(-1)
         Wm = self._Wm

@@ -164,8 +164,13 @@ class ActiveSet:
             return Plan("replace", slot, s, mu, sigma, vid, "remove")
         return Plan("delete", slot, vid=vid, op="remove")
 
-    def commit(self, plan: Plan, point: ViaPoint | None = None) -> None:
-        """Apply a plan made by :meth:`plan_add` (with its ``point``) or :meth:`plan_remove`."""
+    def commit(
+        self, plan: Plan, point: ViaPoint | None = None, precision: FloatArray | None = None
+    ) -> None:
+        """Apply a plan made by :meth:`plan_add` (with its ``point``) or :meth:`plan_remove`.
+
+        ``precision``: ``precisions(plan.sigma[None])`` when the caller has it already.
+        """
         vid = plan.vid
         if plan.op == "add":
             assert point is not None
@@ -175,7 +180,8 @@ class ActiveSet:
             self.s[plan.slot] = plan.s
             self.mu[plan.slot] = plan.mu
             self.sigma[plan.slot] = plan.sigma
-            self.precision[plan.slot] = precisions(plan.sigma[None])[0]
+            P = precisions(plan.sigma[None]) if precision is None else precision
+            self.precision[plan.slot] = P[0]
             if plan.op == "add":
                 self.stacks[plan.slot] += (("via", vid),)
                 self.slot_of[vid] = plan.slot
@@ -184,7 +190,8 @@ class ActiveSet:
             self.s = np.concatenate([self.s, plan.s[None]])
             self.mu = np.concatenate([self.mu, plan.mu[None]])
             self.sigma = np.concatenate([self.sigma, plan.sigma[None]])
-            self.precision = np.concatenate([self.precision, precisions(plan.sigma[None])])
+            P = precisions(plan.sigma[None]) if precision is None else precision
+            self.precision = np.concatenate([self.precision, P])
             self.stacks.append((("via", vid),))
             self.slot_of[vid] = plan.slot
         elif plan.kind == "delete":
