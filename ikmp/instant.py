@@ -14,7 +14,7 @@ problem is ill-conditioned (a smooth kernel and ``sigma_bar = 1e-9 I``): removin
 subtracts two huge terms. Every solve through the inverse is therefore refined against the exact
 ``K + lambda Sigma`` (a product with the cached N x N scalar kernel matrix, never the dense
 matrix), which brings predictions to the accuracy of a direct solve: one step, none when the
-normwise backward error is already at the rounding level (that of a Cholesky solve; an append
+componentwise backward error is already at the rounding level (LAPACK's stopping rule; an append
 solved by block elimination on the previous solution, for a point the others barely see), more
 for an ill-conditioned set (see :mod:`ikmp.kmp`). Because the inverse only has to precondition
 refinement, kernel values of a new point too small to matter are dropped
@@ -228,11 +228,15 @@ class InstantKMP(KMPBase):
         W.slack = SLACK_POINTS * D
         return W
 
+    def _kernel_matrix(self) -> FloatArray:
+        # Room for SLACK_POINTS appends, as in the inverses' buffers (made before the inverses:
+        # the copy does not raise the peak memory of a refit).
+        n = self._set.n
+        self._Kbuf = padded_square(super()._kernel_matrix(), n + SLACK_POINTS)
+        return self._Kbuf[:n, :n]
+
     def _refit(self) -> None:
         super()._refit()
-        n = self._K.shape[0]  # room for SLACK_POINTS appends, as in the inverses' buffers
-        self._Kbuf = padded_square(self._K, n + SLACK_POINTS)
-        self._K = self._Kbuf[:n, :n]
         self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
         self._columns.clear()
         self._rho0 = self.residuals()

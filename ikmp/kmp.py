@@ -108,24 +108,20 @@ def _relative(r: FloatArray, b: FloatArray) -> float:
     return err / scale if scale > 0 else (0.0 if err == 0 else np.inf)
 
 
-#: Normwise backward error at which a solve is not refined further: the solution is then
-#: exact for a matrix and right-hand side that differ from the true ones by a few units in the
-#: last place, as good as a (normwise backward stable) Cholesky solve can be.
+#: Componentwise backward error at which a solve is not refined further (LAPACK's ``xPORFS``
+#: stops at the machine epsilon): the solution is then exact for a matrix and right-hand side
+#: that differ from the true ones by a few units in the last place of every entry, better than
+#: a (normwise backward stable) Cholesky solve. Componentwise, not normwise: a desired mean many
+#: orders of magnitude above the others leaves the small rows' residuals invisible in a norm.
 BACKWARD_EPS = 4 * float(np.finfo(np.float64).eps)
 
 
 def _backward_error(r: FloatArray, Mx_abs: FloatArray, b: FloatArray) -> float:
-    """``max|r| / (max(|M| |x|) + max|b|)``: at least the normwise backward error
-    ``||r|| / (||M|| ||x|| + ||b||)`` (infinity norms), since ``max(|M| |x|) <= ||M|| ||x||``.
-    Componentwise it would be large wherever ``b_i`` and ``(|M| |x|)_i`` both vanish (a desired
-    point at the origin far from the others), for no loss of accuracy."""
-    den = (float(np.max(Mx_abs)) if Mx_abs.size else 0.0) + (
-        float(np.max(np.abs(b))) if b.size else 0.0
-    )
-    err = float(np.max(np.abs(r))) if r.size else 0.0
-    if not np.isfinite(err):
-        return np.inf
-    return err / den if den > 0 else (0.0 if err == 0 else np.inf)
+    """Oettli-Prager componentwise backward error ``max_i |r_i| / (|M| |x| + |b|)_i``."""
+    den = Mx_abs + np.abs(b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(den > 0, np.abs(r) / den, np.where(r == 0, 0.0, np.inf))
+    return float(np.max(w)) if w.size else 0.0
 
 
 def _ndim(x: Any) -> int:
@@ -419,9 +415,13 @@ class KMPBase:
         self._coef = coef
         self.n_refits += 1
 
+    def _kernel_matrix(self) -> FloatArray:
+        """The scalar kernel matrix ``k(s_i, s_j)`` of the active set, ``(n, n)``."""
+        return rbf(self._set.s, self._set.s, self.kh)
+
     def _factor(self) -> None:
         """The kernel matrix and both inverses of the active set (eqs. 2-4, Cholesky)."""
-        self._K = rbf(self._set.s, self._set.s, self.kh)
+        self._K = self._kernel_matrix()
         try:
             Wm = self._build_inverse(self.lambda_mean)
             # Drop the old inverses before building the second one: at most three dense
@@ -461,7 +461,7 @@ class KMPBase:
         ill-conditioned (tiny ``sigma_bar``). Cost: one pass over W plus O(n^2 D). The relative
         residual before refinement, ``max|b - M x| / max|b|``, is kept in ``_residual``: it
         measures how well W inverts M on this right-hand side. ``may_stop``: ``x`` may already be
-        accurate (not a plain product with W); it is returned as is when its normwise
+        accurate (not a plain product with W); it is returned as is when its componentwise
         backward error is at the rounding level.
         """
         r = b - self._matvec(lam, x)
