@@ -2,11 +2,12 @@
 
 Incremental updates and predictions are matrix-vector products and thin matrix products: memory
 bound, a millisecond or less each. On a machine with few cores a multi-threaded BLAS takes about
-as long to wake its threads as such a product takes (measured on 2 cores, OpenBLAS 0.3.31: a
-MiKMP replace + prediction at N = 1000, D = 3 took 36-47 ms with two threads and 19 ms with one;
-an iKMP one 31-36 ms and 23-26 ms). The models' public operations therefore run with one BLAS
-thread (:func:`one_thread`), and the compute-bound work inside them (Cholesky refits, folding the
-deferred correction into the inverse) with the threads the process had (:func:`process_threads`).
+as long to wake its threads as such a product takes: ``python scripts/bench_threads.py`` on 2
+cores (OpenBLAS 0.3.31; replace + prediction, N = 1000, D = 3) printed MiKMP 16.4 ms with one
+thread and 27.4 ms with two, iKMP 35.8 and 36.8 ms. The models' public operations therefore run
+with one BLAS thread (:func:`one_thread`), and the compute-bound work inside them (Cholesky
+refits, folding the deferred correction into the inverse) with the threads the process had
+(:func:`process_threads`).
 :func:`set_update_threads` changes the number, or turns this off. threadpoolctl (already a
 dependency of scikit-learn) does the switching; the nesting count is ours, so that the local
 models of a parallel mixture share one switch.

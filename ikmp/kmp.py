@@ -36,9 +36,9 @@ REFINE_MORE = 1e-6
 
 #: Bound on the error of a query's quadratic form ``k* M^-1 k*^T`` (in units of
 #: ``k(s*, s*) = 1``) past which its covariance solve takes more refinement steps; see
-#: :meth:`KMPBase._quadratic_form`. Measured on the core benchmark's reference (N = 1000-2000,
-#: kh = 5, sigma_bar = 1e-9 I): two direct Cholesky solves that differ only in the order of the
-#: points differ by ~1e-15, the bound reaches 1e-13 where the actual error is 1e-14 to 1e-15.
+#: :meth:`KMPBase._quadratic_form`. The bound is loose (tests/test_kmp.py::
+#: test_covariance_error_bound prints it beside the exact error and the order floor, ~1e-15, of
+#: a direct solve), so the tolerance sits above that floor.
 COV_ERROR_TOL = 1e-12
 
 #: Covariance of a desired point when none is given: the paper's choice for exact adaptation.

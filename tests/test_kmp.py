@@ -16,6 +16,7 @@ from kmp_reference import (
     Params,
     check_models,
     compare,
+    dense_matrix,
     direct_predict,
     one_blas_thread,
     order_floor,
@@ -327,3 +328,41 @@ def test_mixture_failed_add_restores_bit_exactly() -> None:
     with pytest.raises(ValueError, match="ill-conditioned"):
         m.add_via_point(2.5 + 1e-8, [5.0, 5.0], 1e-12 * np.eye(2))
     _assert_same(_state(m, q), before)
+
+
+def test_covariance_error_bound() -> None:
+    """The bound that decides extra covariance refinement (ikmp.kmp.COV_ERROR_TOL) holds: for the
+    residual R of an approximate solve T ~ M^-1 k*^T, the exact error R^T M^-1 R of the corrected
+    quadratic form is at most sum_i R_i^T (lambda Sigma_i)^-1 R_i. Checked on the core benchmark's
+    reference with a stiff desired point; the predicted covariance equals the direct solve."""
+    from ikmp.bench.core import HYPER, core_reference
+    from ikmp.kernels import rbf
+    from ikmp.kmp import COV_ERROR_TOL
+
+    ref = core_reference(300)
+    m = ikmp.InstantKMP(ref, **HYPER)
+    j = 100
+    m.add_via_point(ref.s[j], ref.mu[j] + 0.05, 1e-9)
+    m.add_via_point(0.5 * (ref.s[200] + ref.s[201]), ref.mu[200], 1e-9)  # an append
+    q = np.linspace(0.3, 9.7, 9)[:, None]
+    act = m.active_set()
+    lam, D = HYPER["lambda_cov"], 3
+    M = dense_matrix(act.s, act.sigma, HYPER["kh"], lam)
+    kq = rbf(q, act.s, HYPER["kh"])
+    Kt = np.kron(kq, np.eye(D))  # (Q D, n D)
+    T = m._Wc.dot(Kt.T).T  # the model's (unrefined) solve
+    R = Kt - T @ M
+    exact = np.einsum("rm,rm->r", R, np.linalg.solve(M, R.T).T)
+    P = np.linalg.inv(lam * act.sigma)
+    R4 = R.reshape(len(q) * D, -1, D)
+    bound = np.einsum("ria,iac,ric->r", R4, P, R4)
+    assert np.all(exact <= bound * (1 + 1e-6) + 1e-30), (exact, bound)
+    print("bound", bound.max(), "exact", exact.max())
+    # and the prediction equals the direct solve within the tolerance plus its order floor
+    _, cov = m.predict(q)
+    rng = np.random.default_rng(0)
+    p = Params(kh=HYPER["kh"], lambda_mean=HYPER["lambda_mean"], lambda_cov=lam)
+    _, want = direct_predict(act.s, act.mu, act.sigma, q, p)
+    floor = order_floor(act.s, act.mu, act.sigma, q, p, rng)[1]
+    print("cov error", np.abs(cov - want).max(), "order floor", floor)
+    assert np.abs(cov - want).max() <= COV_ERROR_TOL + 100 * floor
