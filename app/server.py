@@ -31,6 +31,7 @@ from .session import (
     parse_session,
     safe_name,
     save_session,
+    session_from_first,
 )
 
 FloatArray = NDArray[np.float64]
@@ -791,13 +792,7 @@ class TabApp:
         self.replaying = True
         self._stop_replay = False
         try:
-            s = Session(
-                task=first["task"],
-                letter=first.get("letter", T.DEFAULT_LETTER),
-                opening=False,
-                demos=first.get("demos"),
-                t=first.get("t", 0.0),
-            )
+            s = session_from_first(first)
             self._install(s, "Replaying")
             t_prev = float(first.get("t", 0.0))
             for i, a in enumerate(acts[1:], start=1):

@@ -657,19 +657,24 @@ def parse_session(data: bytes | str) -> dict[str, Any]:
     return doc
 
 
+def session_from_first(first: dict[str, Any]) -> Session:
+    """The session a recording starts from: its first (task) action, without the opening (whose
+    steps the recording holds as actions of their own)."""
+    return Session(
+        task=first["task"],
+        letter=first.get("letter", T.DEFAULT_LETTER),
+        opening=False,
+        demos=first.get("demos"),
+        t=first.get("t", 0.0),
+    )
+
+
 def replay_actions(doc: dict[str, Any]) -> Session:
     """A fresh session with every action of ``doc`` applied (no waiting); ``ValueError`` names the
     failing action."""
     acts = doc["actions"]
-    first = acts[0]
     try:
-        s = Session(
-            task=first["task"],
-            letter=first.get("letter", T.DEFAULT_LETTER),
-            opening=False,
-            demos=first.get("demos"),
-            t=first.get("t", 0.0),
-        )
+        s = session_from_first(acts[0])
     except ValueError as exc:
         raise ValueError(f"action 0 (task): {exc}") from None
     for i, a in enumerate(acts[1:], start=1):

@@ -74,7 +74,7 @@ class BrowserClient:
                     continue
                 msgs = decode_frame(raw)
                 with self._cv:
-                    self.messages.extend((t, m) for m in msgs)
+                    self._keep(t, msgs)
                     self._cv.notify_all()
         except Exception:
             pass
@@ -82,6 +82,10 @@ class BrowserClient:
             with self._cv:
                 self._closed = True
                 self._cv.notify_all()
+
+    def _keep(self, t: float, msgs: list[dict[str, Any]]) -> None:
+        """Store the messages of one frame received at ``t`` (called holding ``_cv``)."""
+        self.messages.extend((t, m) for m in msgs)
 
     def send(self, type_: str, **fields: Any) -> None:
         self.ws.send(msgspec.msgpack.encode({"type": type_, **fields}))

@@ -99,39 +99,21 @@ class LoadClient(BrowserClient):
         self.plot_vias: list[tuple[float, float, np.ndarray]] = []  # (time, last adapted t, ys)
         super().__init__(port, host)
 
-    def _read(self) -> None:
-        from app.wsclient import decode_frame
-
-        try:
-            for raw in self.ws:
-                t = time.perf_counter()
-                if isinstance(raw, str):
-                    continue
-                msgs = decode_frame(raw)
-                with self._cv:
-                    for m in msgs:
-                        kind = str(m.get("type", ""))
-                        if _IS_ADAPTED(m):
-                            pts = m["props"]["points"] if "props" in m else m["updates"]["points"]
-                            self.adapted = np.asarray(pts, dtype=np.float32).reshape(-1, 2, 3)
-                            self.adapted_t = t
-                            self.adapted_times.append(t)
-                            self.n_adapted += 1
-                        elif kind == "GuiUpdateMessage" and "data" in m.get("updates", {}):
-                            col = np.asarray(m["updates"]["data"][-1], dtype=np.float64)
-                            vals = col[np.isfinite(col)]
-                            self.plot_vias.append((t, self.adapted_t, vals))
-                        elif (kind.startswith("Gui") and "props" in m) or kind.startswith(
-                            "Notification"
-                        ):
-                            self.messages.append((t, m))
-                    self._cv.notify_all()
-        except Exception:
-            pass
-        finally:
-            with self._cv:
-                self._closed = True
-                self._cv.notify_all()
+    def _keep(self, t: float, msgs: list[dict[str, Any]]) -> None:
+        for m in msgs:
+            kind = str(m.get("type", ""))
+            if _IS_ADAPTED(m):
+                pts = m["props"]["points"] if "props" in m else m["updates"]["points"]
+                self.adapted = np.asarray(pts, dtype=np.float32).reshape(-1, 2, 3)
+                self.adapted_t = t
+                self.adapted_times.append(t)
+                self.n_adapted += 1
+            elif kind == "GuiUpdateMessage" and "data" in m.get("updates", {}):
+                col = np.asarray(m["updates"]["data"][-1], dtype=np.float64)
+                vals = col[np.isfinite(col)]
+                self.plot_vias.append((t, self.adapted_t, vals))
+            elif (kind.startswith("Gui") and "props" in m) or kind.startswith("Notification"):
+                self.messages.append((t, m))
 
 
 def open_tab(srv: Any, timeout: float = 120.0) -> tuple[LoadClient, Any]:
