@@ -148,3 +148,13 @@ def as_spd(S: ArrayLike, name: str, dim: int, stacked: bool = False) -> FloatArr
     except np.linalg.LinAlgError:
         raise ValueError(f"{name} is not positive definite") from None
     return a
+
+
+def kmp_hyperparameters(
+    kh: Any, lambda_mean: Any, lambda_cov: Any, alpha: Any
+) -> tuple[float, float, float, float]:
+    """Validated ``(kh, lambda_mean, lambda_cov, alpha)`` of eq. (1), each a finite number > 0;
+    ``lambda_cov=None`` is ``lambda_mean``."""
+    lam_m = positive(lambda_mean, "lambda_mean")
+    lam_c = lam_m if lambda_cov is None else positive(lambda_cov, "lambda_cov")
+    return positive(kh, "kh"), lam_m, lam_c, positive(alpha, "alpha")

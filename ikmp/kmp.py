@@ -18,9 +18,9 @@ from scipy.linalg import lapack
 
 from ._blas import one_thread, process_threads
 from ._inverse import NotPositiveDefinite, SymmetricInverse
-from ._validation import FloatArray, as_inputs, as_spd, as_vector, positive
+from ._validation import FloatArray, as_inputs, as_spd, as_vector, kmp_hyperparameters, positive
 from .kernels import rbf
-from .reference import ReferenceTrajectory
+from .reference import OnReference, ReferenceTrajectory
 from .viapoints import ActiveSet, Plan, ViaPoint, copy_points, default_zeta
 
 log = logging.getLogger("ikmp")
@@ -141,7 +141,7 @@ def _finite_prediction(a: FloatArray) -> FloatArray:
     return a
 
 
-class KMPBase:
+class KMPBase(OnReference):
     """Shared state and prediction of the KMP models.
 
     Parameters
@@ -171,15 +171,10 @@ class KMPBase:
         alpha: float = 1.0,
         zeta: float | None = None,
     ) -> None:
-        if not isinstance(ref, ReferenceTrajectory):
-            raise ValueError(f"ref must be a ReferenceTrajectory, got {type(ref).__name__}")
-        self.ref = ref
-        self.kh = positive(kh, "kh")
-        self.lambda_mean = positive(lambda_mean, "lambda_mean")
-        self.lambda_cov = (
-            self.lambda_mean if lambda_cov is None else positive(lambda_cov, "lambda_cov")
+        self._take_reference(ref)
+        self.kh, self.lambda_mean, self.lambda_cov, self.alpha = kmp_hyperparameters(
+            kh, lambda_mean, lambda_cov, alpha
         )
-        self.alpha = positive(alpha, "alpha")
         self.zeta = default_zeta(ref.s) if zeta is None else positive(zeta, "zeta")
         self._set = ActiveSet(ref, self.zeta)
         self._next_id = 0
@@ -194,16 +189,6 @@ class KMPBase:
         self._check_conditioning()
 
     # ------------------------------------------------------------------ properties
-    @property
-    def input_dim(self) -> int:
-        """``I``."""
-        return self.ref.input_dim
-
-    @property
-    def output_dim(self) -> int:
-        """``D``."""
-        return self.ref.output_dim
-
     @property
     def n_points(self) -> int:
         """Current length of the (updated) reference trajectory."""

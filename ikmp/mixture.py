@@ -13,7 +13,7 @@ from ._blas import one_thread
 from ._validation import FloatArray, as_inputs, positive
 from .instant import InstantKMP
 from .kmp import KMP, KMPBase
-from .reference import ReferenceTrajectory
+from .reference import OnReference, ReferenceTrajectory
 from .viapoints import ViaPoint, copy_points, default_zeta
 
 T = TypeVar("T")
@@ -69,7 +69,7 @@ def gaussian_product(
 PRODUCT_FLOOR = 1e-15
 
 
-class MixtureKMP:
+class MixtureKMP(OnReference):
     """A mixture of (instant) KMPs: the reference split into ``n_models`` local models.
 
     Every local model receives every desired point (applying eq. (5) among its own points); the
@@ -109,8 +109,7 @@ class MixtureKMP:
         zeta: float | None = None,
         **local_kw: Any,
     ) -> None:
-        if not isinstance(ref, ReferenceTrajectory):
-            raise ValueError(f"ref must be a ReferenceTrajectory, got {type(ref).__name__}")
+        self._take_reference(ref)
         if isinstance(n_models, bool) or not isinstance(n_models, (int, np.integer)):
             raise ValueError(f"n_models must be an integer, got {n_models!r}")
         if not 1 <= n_models <= ref.n_points:
@@ -170,16 +169,6 @@ class MixtureKMP:
             pool.shutdown(wait=False)
 
     # ------------------------------------------------------------------ properties
-    @property
-    def input_dim(self) -> int:
-        """``I``."""
-        return self.ref.input_dim
-
-    @property
-    def output_dim(self) -> int:
-        """``D``."""
-        return self.ref.output_dim
-
     @property
     def n_refits(self) -> int:
         """Refits done by the local models, summed."""

@@ -228,3 +228,24 @@ def _demo_list(demos: Any, name: str) -> list[Any]:
             f"{name} must be a list of arrays (one per demonstration), got {type(demos).__name__}"
         )
     return list(demos)
+
+
+class OnReference:
+    """A model built on a :class:`ReferenceTrajectory` (``self.ref``) and its dimensions."""
+
+    ref: ReferenceTrajectory
+
+    def _take_reference(self, ref: Any) -> None:
+        if not isinstance(ref, ReferenceTrajectory):
+            raise ValueError(f"ref must be a ReferenceTrajectory, got {type(ref).__name__}")
+        self.ref = ref
+
+    @property
+    def input_dim(self) -> int:
+        """``I``."""
+        return self.ref.input_dim
+
+    @property
+    def output_dim(self) -> int:
+        """``D``."""
+        return self.ref.output_dim

@@ -37,14 +37,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import minimize
 
-from .._validation import FloatArray, as_inputs, positive
+from .._validation import FloatArray, as_inputs, kmp_hyperparameters, positive
 from ..kernels import rbf
 from ..kmp import KMP
-from ..reference import ReferenceTrajectory
+from ..reference import OnReference, ReferenceTrajectory
 from ..viapoints import ViaPoint, copy_points
 
 
-class NullSpaceKMP:
+class NullSpaceKMP(OnReference):
     """NS-KMP: adaptation as a secondary objective through KMP's null-space projector.
 
     Parameters
@@ -80,17 +80,12 @@ class NullSpaceKMP:
         maxiter: int = 500,
         tol: float = 1e-12,
     ) -> None:
-        if not isinstance(ref, ReferenceTrajectory):
-            raise ValueError(f"ref must be a ReferenceTrajectory, got {type(ref).__name__}")
+        self._take_reference(ref)
         if isinstance(maxiter, bool) or not isinstance(maxiter, (int, np.integer)) or maxiter < 1:
             raise ValueError(f"maxiter must be an integer >= 1, got {maxiter!r}")
-        self.ref = ref
-        self.kh = positive(kh, "kh")
-        self.lambda_mean = positive(lambda_mean, "lambda_mean")
-        self.lambda_cov = (
-            self.lambda_mean if lambda_cov is None else positive(lambda_cov, "lambda_cov")
+        self.kh, self.lambda_mean, self.lambda_cov, self.alpha = kmp_hyperparameters(
+            kh, lambda_mean, lambda_cov, alpha
         )
-        self.alpha = positive(alpha, "alpha")
         self.search_range = positive(search_range, "search_range")
         self.maxiter = int(maxiter)
         self.tol = positive(tol, "tol")
@@ -110,16 +105,6 @@ class NullSpaceKMP:
         self.last_result: Any = None
 
     # ------------------------------------------------------------------ properties
-    @property
-    def input_dim(self) -> int:
-        """``I``."""
-        return self.ref.input_dim
-
-    @property
-    def output_dim(self) -> int:
-        """``D``."""
-        return self.ref.output_dim
-
     @property
     def via_points(self) -> dict[int, ViaPoint]:
         """The desired points by id (copies)."""
