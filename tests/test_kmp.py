@@ -319,15 +319,44 @@ def test_nearly_duplicate_points_equal_direct_solve(name: str) -> None:
         assert c.err_cov <= 100 * c.floor_cov, str(c)
 
 
-def test_mixture_failed_add_restores_bit_exactly() -> None:
-    ref = _ref(20, 1, 2, seed=8)[-1]
-    m = FACTORIES["MixtureKMP"](ref, kh=0.5, lambda_mean=1e-4, zeta=1e-9)
-    m.add_via_point(2.5, [0.0, 0.0], 1e-12 * np.eye(2))
+@pytest.mark.parametrize("max_rank", [2, 3])
+def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
+    monkeypatch: pytest.MonkeyPatch, max_rank: int
+) -> None:
+    """A desired point that makes one local model numerically singular (a stiff point 1e-8 from
+    a stiff reference point of its own) while the others take it, each one update from folding
+    its deferred terms into the dense part (held off during the add, see KMPBase._snapshot): the
+    add is refused and every local model is left bit for bit as it was."""
+    n = 24
+    t = np.linspace(0.0, 5.0, n)
+    mu = np.stack([np.sin(t), np.cos(t)], axis=1)
+    sig = np.tile(1e-3 * np.eye(2), (n, 1, 1))
+    sig[3] = 1e-12 * np.eye(2)
+    ref = ikmp.ReferenceTrajectory(t, mu, sig)
+    m = ikmp.MixtureKMP(ref, n_models=3, kh=20.0, lambda_mean=1e-4, zeta=1e-9, max_rank=max_rank)
+    m.add_via_point(2.4, [0.0, 0.0], 1e-6 * np.eye(2))
+    ranks = [w.rank for lm in m.models for w in (lm._Wm, lm._Wc)]
     q = np.linspace(-1.0, 6.0, 11)
     before = _state(m, q)
+    from ikmp._inverse import SymmetricInverse
+
+    held: list[int] = []
+    orig = SymmetricInverse.add
+
+    def spy(self, U, S):  # type: ignore[no-untyped-def]
+        out = orig(self, U, S)
+        if self.hold:
+            held.append(self.rank)
+        return out
+
+    monkeypatch.setattr(SymmetricInverse, "add", spy)
     with pytest.raises(ValueError, match="ill-conditioned"):
-        m.add_via_point(2.5 + 1e-8, [5.0, 5.0], 1e-12 * np.eye(2))
+        m.add_via_point(t[3] + 1e-8, [5.0, 5.0], 1e-12 * np.eye(2))
     _assert_same(_state(m, q), before)
+    assert held and max(held) > max_rank, held  # some local model took it and held a fold
+    assert [w.rank for lm in m.models for w in (lm._Wm, lm._Wc)] == ranks
+    m.add_via_point(4.0, [1.0, 1.0], 1e-6 * np.eye(2))  # folds now, and stays exact
+    assert all(w.rank <= max_rank for lm in m.models for w in (lm._Wm, lm._Wc))
 
 
 def test_covariance_error_bound() -> None:
