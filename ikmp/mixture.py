@@ -220,19 +220,19 @@ class MixtureKMP(OnReference):
 
         self._weights = None
         snaps = [m._snapshot() for m in self.models]
-        restored = False
         try:
             errors = self._map(add, self.models)
-            failed = [e for e in errors if e is not None]
-            if failed:  # all or nothing: the local models that took the point are restored exactly
-                for m, snap in zip(self.models, snaps, strict=True):
-                    m._restore(snap)
-                restored = True
-                raise failed[0]
-        finally:
-            if not restored:
-                for m, snap in zip(self.models, snaps, strict=True):
-                    m._release(snap)
+        except BaseException:  # not a refusal (e.g. interrupted): keep what each model did
+            for m, snap in zip(self.models, snaps, strict=True):
+                m._release(snap)
+            raise
+        failed = [e for e in errors if e is not None]
+        if failed:  # all or nothing: the local models that took the point are restored exactly
+            for m, snap in zip(self.models, snaps, strict=True):
+                m._restore(snap)
+            raise failed[0]
+        for m, snap in zip(self.models, snaps, strict=True):
+            m._release(snap)
         self._via[vid] = point
 
     @one_thread()

@@ -73,18 +73,12 @@ def default_zeta(s: FloatArray) -> float:
 
 
 def precisions(sigma: FloatArray) -> FloatArray:
-    """``Sigma_i^-1`` for covariances ``(n, D, D)`` (NaN where one is singular to working
-    precision: every bound computed from it then fails, and the caller takes the safe path)."""
+    """``Sigma_i^-1`` for covariances ``(n, D, D)``; all NaN when one is singular to working
+    precision (every bound computed from them then fails, and the caller takes the safe path)."""
     try:
         return np.asarray(np.linalg.inv(sigma), dtype=np.float64)
     except np.linalg.LinAlgError:
-        out = np.full(sigma.shape, np.nan)
-        for i, S in enumerate(sigma):
-            try:
-                out[i] = np.linalg.inv(S)
-            except np.linalg.LinAlgError:
-                pass
-        return out
+        return np.full(sigma.shape, np.nan)
 
 
 class ActiveSet:

@@ -312,7 +312,7 @@ def run_task(
         else:
             run.append(method)
     keys = ("update", "move", "predict_1", "predict_N")
-    samples = {m: {k: [] for k in keys} for m in run}  # type: dict[str, dict[str, list[float]]]
+    samples: dict[str, dict[str, list[float]]] = {m: {k: [] for k in keys} for m in run}
     errors: dict[str, dict[str, Any]] = {m: {} for m in run}
     extra: dict[str, dict[str, Any]] = {m: {} for m in run}
     bar = Progress(repeats, task, enabled=progress)
