@@ -49,7 +49,7 @@ def demo_server(tmp_path_factory: pytest.TempPathFactory, one_blas_thread: None)
 @pytest.fixture
 def connect(demo_server: Any) -> Iterator[Callable[[], tuple[Any, Any]]]:
     """``connect()`` opens a websocket tab and returns ``(client, tab app)`` once it is ready."""
-    from app.wsclient import BrowserClient
+    from app.wsclient import BrowserClient, wait_until
 
     opened: list[Any] = []
 
@@ -63,6 +63,11 @@ def connect(demo_server: Any) -> Iterator[Callable[[], tuple[Any, Any]]]:
             if new:
                 app = demo_server.apps[new.pop()]
                 assert app.wait_idle(max(1.0, t_end - time.monotonic())), "tab never got ready"
+                # The server sends asynchronously: ready means the scene has reached the client.
+                assert wait_until(
+                    lambda: any(m.get("name") == "/traj/main/adapted" for _, m in c.messages),
+                    max(1.0, t_end - time.monotonic()),
+                ), "the tab's scene never reached the client"
                 return c, app
             time.sleep(0.02)
         raise TimeoutError("the server did not create a tab")
