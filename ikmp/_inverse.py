@@ -16,6 +16,7 @@ kernel row truncated to zero, see :func:`ikmp.instant.kernel_support`): such upd
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -27,6 +28,8 @@ from ._validation import FloatArray
 #: Contiguous runs of nonzero kernel values past which :meth:`SymmetricInverse.dot_kron_B` reads
 #: every row instead (one strided product per run and output dimension).
 MAX_RUNS = 8
+
+_versions = itertools.count()
 
 
 class NotPositiveDefinite(ValueError):
@@ -88,6 +91,14 @@ class SymmetricInverse:
         # Products B (kq (x) I_D) at some queries, kept up to date by append and delete and
         # dropped by a fold: (queries, kq, TB) with TB of shape (Q, D, m); see KMPBase.
         self.tb: tuple[FloatArray, FloatArray, FloatArray] | None = None
+        #: Changes with every change of ``W`` (unique across instances): caches of products
+        #: with ``W`` kept elsewhere record the version they hold for.
+        self.version = next(_versions)
+
+    def touch(self) -> None:
+        """Record a change of ``W`` made from outside (a rollback, see ``KMPBase._restore``)."""
+        self.version = next(_versions)
+        self.tb = None
 
     @property
     def B(self) -> FloatArray:
@@ -181,6 +192,7 @@ class SymmetricInverse:
     # ------------------------------------------------------------------ updates
     def add(self, U: FloatArray, S: FloatArray) -> bool:
         """``W += U S U^T`` (deferred). Returns True when this folded the correction into B."""
+        self.version = next(_versions)
         r = self.rank
         S2 = np.zeros((r + S.shape[0], r + S.shape[0]))
         S2[:r, :r] = self.S
@@ -196,6 +208,7 @@ class SymmetricInverse:
         """Fold the deferred correction into ``B`` (one gemm pass, in row blocks)."""
         if not self.rank:
             return
+        self.version = next(_versions)
         V = self.U @ self.S
         B = self.B
         with process_threads():  # O(m^2 r), compute-bound
@@ -215,6 +228,7 @@ class SymmetricInverse:
         """
         m, D = u.shape
         m2 = m + D
+        self.version = next(_versions)
         if m2 > self._buf.shape[0]:
             self._buf = padded_square(self.B, m2 + self.slack)
         uG = u @ Gamma_inv
@@ -254,6 +268,7 @@ class SymmetricInverse:
         folded : whether the correction was folded into ``B``.
         """
         J = slice(j * D, (j + 1) * D)
+        self.version = next(_versions)
         if w is None:
             w = self.columns(j, D)
         WJJ_inv = chol_inv(w[J], "the removed block of the inverse (eq. 12)")

@@ -44,7 +44,7 @@ from ._blas import one_thread
 from ._inverse import NotPositiveDefinite, SymmetricInverse, chol_inv, padded_square
 from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
-from .kmp import KMPBase, log
+from .kmp import KMPBase, QueryProducts, log
 from .reference import ReferenceTrajectory
 from .viapoints import Plan, ViaPoint, precisions
 
@@ -96,8 +96,121 @@ def append_factors(
 ) -> tuple[FloatArray, FloatArray]:
     """Eq. (15): ``u = A^-1 E`` and ``Gamma^-1`` with ``Gamma = G - F A^-1 E``, ``E = k (x) I``."""
     D = G.shape[0]
+    if not k.any():  # a point the others do not see (truncated): u = 0, Gamma = G
+        return np.zeros((W.size, D)), chol_inv(G, "the Schur complement (eq. 15)")
     u = W.dot_kron(k[None, :], D)[0].T
     return u, chol_inv(G - _kron_T(k, u, D), "the Schur complement (eq. 15)")
+
+
+def _decoupled(w: FloatArray, J: slice) -> bool:
+    """Whether block column ``w = W[:, J]`` of an inverse is zero off block ``J``."""
+    return not (np.any(w[: J.start]) or np.any(w[J.stop :]))
+
+
+def appended_residual(
+    r: FloatArray,
+    Mx_abs: FloatArray,
+    coef: FloatArray,
+    k: FloatArray,
+    y: FloatArray,
+    G: FloatArray,
+    mu_bar: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """Residual ``b - M x`` and ``|M| |x|`` of ``x = [coef, y]`` after an append, in O(n D).
+
+    ``M`` gains the border ``k (x) I_D`` (exact kernel values, ``k`` of shape ``(n,)``) and the
+    diagonal block ``G``; ``r`` and ``Mx_abs`` are those of ``coef`` for the previous ``M``
+    (computed exactly). Used when the truncated inverse couples the new point to no other
+    (eq. 15 with ``u = 0``): the block elimination leaves ``coef`` as it was.
+    """
+    n, D = k.shape[0], y.shape[0]
+    C = coef.reshape(n, D)
+    r_old = r.reshape(n, D) - k[:, None] * y[None, :]
+    r_new = mu_bar - k @ C - G @ y
+    a_old = Mx_abs.reshape(n, D) + k[:, None] * np.abs(y)[None, :]
+    a_new = k @ np.abs(C) + np.abs(G) @ np.abs(y)
+    return np.concatenate([r_old.reshape(-1), r_new]), np.concatenate([a_old.reshape(-1), a_new])
+
+
+def _without(n: int, j: int) -> FloatArray:
+    """Slot order after deleting slot ``j`` of ``n`` (the last slot moves into ``j``)."""
+    idx = np.arange(n)
+    idx[j] = n - 1
+    return idx[: n - 1]
+
+
+def deleted_residual(
+    r: FloatArray, Mx_abs: FloatArray, coef: FloatArray, k: FloatArray, j: int
+) -> tuple[FloatArray, tuple[FloatArray, FloatArray]] | None:
+    """``x`` = ``coef`` without slot ``j``, its residual and ``|M| |x|`` after the deletion, O(n D).
+
+    ``k`` is the deleted point's exact coupling column (``k[j] = 0``); ``r`` and ``Mx_abs`` are
+    those of ``coef`` before. None when the deleted point's terms dominate a row (subtracting
+    them would cancel the digits of the rest): the caller then computes them.
+    """
+    n = k.shape[0]
+    D = coef.shape[0] // n
+    C = coef.reshape(n, D)
+    t = k[:, None] * C[j][None, :]
+    a = Mx_abs.reshape(n, D)
+    if np.any(np.abs(t) > 0.5 * a):
+        return None
+    idx = _without(n, j)
+    r_new = (r.reshape(n, D) + t)[idx].reshape(-1)
+    a_new = (a - np.abs(t))[idx].reshape(-1)
+    return C[idx].reshape(-1), (r_new, a_new)
+
+
+def appended_products(
+    qp: QueryProducts,
+    k: FloatArray,
+    kq_new: FloatArray,
+    Gamma_inv: FloatArray,
+    G: FloatArray,
+    W: SymmetricInverse,
+) -> QueryProducts:
+    """The query products after appending a point that ``W`` couples to no other, O(Q n D^2).
+
+    ``W`` gains the block ``Gamma^-1`` only (eq. 15 with ``u = 0``), so ``T`` gains the rows
+    ``Gamma^-1 kq_new[q]``; the exact residual follows from ``M``'s new border ``k (x) I_D`` and
+    diagonal block ``G`` (see :class:`~ikmp.kmp.QueryProducts`).
+    """
+    Q, n = qp.kq.shape
+    D = G.shape[0]
+    T4 = qp.T.reshape(Q, D, n, D)
+    Tn = kq_new[:, None, None] * Gamma_inv.T[None]  # [q, b, a] = Gamma^-1[a, b] kq_new[q]
+    R4 = qp.R.reshape(Q, D, n, D) - k[None, None, :, None] * Tn[:, :, None, :]
+    Rn = kq_new[:, None, None] * np.eye(D) - np.einsum("i,qbia->qba", k, T4) - Tn @ G.T
+    return QueryProducts(
+        qp.Sq,
+        np.concatenate([qp.kq, kq_new[:, None]], axis=1),
+        np.concatenate([T4, Tn[:, :, None, :]], axis=2).reshape(Q * D, -1),
+        np.concatenate([R4, Rn[:, :, None, :]], axis=2).reshape(Q * D, -1),
+        W,
+        W.version,
+    )
+
+
+def deleted_products(
+    qp: QueryProducts, k: FloatArray, j: int, W: SymmetricInverse
+) -> QueryProducts:
+    """The query products after deleting slot ``j``, which ``W`` coupled to no other, O(Q n D^2).
+
+    ``k`` is the deleted point's exact coupling column (``k[j] = 0``).
+    """
+    Q, n = qp.kq.shape
+    D = qp.T.shape[0] // Q
+    T4 = qp.T.reshape(Q, D, n, D)
+    R4 = qp.R.reshape(Q, D, n, D) + k[None, None, :, None] * T4[:, :, j, None, :]
+    idx = _without(n, j)
+    return QueryProducts(
+        qp.Sq,
+        qp.kq[:, idx],
+        T4[:, :, idx].reshape(Q * D, -1),
+        R4[:, :, idx].reshape(Q * D, -1),
+        W,
+        W.version,
+    )
 
 
 def kernel_support(k: FloatArray, max_trace: float, lam: float) -> FloatArray:
@@ -167,6 +280,8 @@ class InstantKMP(KMPBase):
         self._moved = False
         self._rho0: tuple[float, float] = (0.0, 0.0)
         self._columns: dict[int, FloatArray] = {}
+        #: (coef, version of W_m, r, |M| |coef|) of the last unrefined mean solve, else None.
+        self._mres: tuple[FloatArray, int, FloatArray, FloatArray] | None = None
         self._Bmu: FloatArray
         self._Kbuf: FloatArray
         super().__init__(
@@ -205,6 +320,13 @@ class InstantKMP(KMPBase):
         if folded:
             self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
         return folded
+
+    def _mean_residual(self) -> tuple[FloatArray, FloatArray] | None:
+        """Exact ``(mu - M coef, |M| |coef|)`` of the current coefficients, when known."""
+        c = self._mres
+        if c is not None and c[0] is self._coef and c[1] == self._Wm.version:
+            return c[2], c[3]
+        return None
 
     # ------------------------------------------------------------------ guard
     def residuals(self) -> tuple[float, float]:
@@ -380,6 +502,13 @@ class InstantKMP(KMPBase):
             return
         mu_old = self._set.mu.reshape(-1).copy()
         backup = self._set.copy()
+        # What an update that couples the point to no other (in the truncated inverse) can
+        # follow in O(n D): the mean solve's residual and the last queries' products.
+        mres, qp = self._mean_residual(), self._valid_products()
+        coef_old = self._coef
+        if plan.kind == "delete":
+            k = self._K[j, :].copy()  # the exact coupling column of the deleted point
+            k[j] = 0.0
         self._kernel_update(plan)
         self._set.commit(plan, point, None if plan.kind == "delete" else P_new)
         self._columns.clear()
@@ -416,12 +545,30 @@ class InstantKMP(KMPBase):
             # inverse's residual times |u y|: tiny for a point the others barely see (a far local
             # model of a mixture), where refinement then stops at once (see KMPBase._refine).
             u, Gamma_inv = prepared[0]
-            assert plan.mu is not None
-            y = Gamma_inv @ (plan.mu - _kron_T(supports[0], self._coef[:, None], D)[:, 0])
-            x = np.concatenate([self._coef - u @ y, y])
+            assert plan.mu is not None and plan.sigma is not None
+            y = Gamma_inv @ (plan.mu - _kron_T(supports[0], coef_old[:, None], D)[:, 0])
+            x = np.concatenate([coef_old - u @ y, y])
+            known = None
+            if mres is not None and not supports[0].any():  # u = 0: coef_old unchanged
+                G = np.eye(D) + self.lambda_mean * plan.sigma
+                known = appended_residual(*mres, coef_old, k, y, G, plan.mu)
         else:
-            x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
-        self._coef = self._refine(Wm, self.lambda_mean, mu, x, may_stop=plan.kind == "append")
+            x, known = None, None
+            if plan.kind == "delete" and mres is not None and _decoupled(prepared[0][0], J):
+                x, known = deleted_residual(*mres, coef_old, k, j) or (None, None)
+            if x is None:
+                x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
+        may_stop = known is not None or plan.kind == "append"
+        self._coef = self._refine(Wm, self.lambda_mean, mu, x, may_stop, known)
+        self._mres = None if self._stopped is None else (self._coef, Wm.version, *self._stopped)
+        self._qp = None
+        if qp is not None and plan.kind == "append" and not supports[-1].any():
+            assert plan.s is not None and plan.sigma is not None
+            G = np.eye(D) + self.lambda_cov * plan.sigma
+            kq_new = rbf(qp.Sq, plan.s[None, :], self.kh)[:, 0]
+            self._qp = appended_products(qp, k, kq_new, prepared[-1][1], G, self._Wc)
+        elif qp is not None and plan.kind == "delete" and _decoupled(prepared[-1][0], J):
+            self._qp = deleted_products(qp, k, j, self._Wc)
         self._dirty = True
         try:
             if not (np.all(np.isfinite(self._coef)) and np.isfinite(self._residual)):

@@ -10,6 +10,7 @@ incrementally.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -141,6 +142,36 @@ def _finite_prediction(a: FloatArray) -> FloatArray:
     return a
 
 
+def _kron_rhs(kq: FloatArray, D: int) -> FloatArray:
+    """The right-hand sides ``k*^T`` of the covariance solves, ``(Q D, n D)``.
+
+    ``[(q, b), (i, a)] = kq[q, i] delta_ab``: row ``(q, b)`` is column ``b`` of ``kq[q] (x) I_D``.
+    """
+    Q, n = kq.shape
+    Kt4 = np.zeros((Q, D, n, D))
+    idx = np.arange(D)
+    Kt4[:, idx, :, idx] = kq[None, :, :]
+    return Kt4.reshape(Q * D, n * D)
+
+
+@dataclass
+class QueryProducts:
+    """The covariance solves at some queries: what a prediction at the same queries reuses.
+
+    ``T = W_c (kq (x) I_D)`` (possibly refined) and its exact residual
+    ``R = k*^T - (K + lambda_c Sigma) T``, both ``(Q D, n D)`` (rows ``(q, b)``, columns
+    ``(i, a)``), valid while ``W`` is at ``version``: an update of ``W`` leaves them stale unless
+    the model follows it (a point no other sees, see :mod:`ikmp.instant`).
+    """
+
+    Sq: FloatArray
+    kq: FloatArray
+    T: FloatArray
+    R: FloatArray
+    W: SymmetricInverse
+    version: int
+
+
 class KMPBase(OnReference):
     """Shared state and prediction of the KMP models.
 
@@ -185,6 +216,10 @@ class KMPBase(OnReference):
         self._coef: FloatArray
         self._residual = 0.0
         self._cov_residual = 0.0
+        #: ``(r, |M| |x|)`` of the last solve that :meth:`_refine` returned unrefined, else None.
+        self._stopped: tuple[FloatArray, FloatArray] | None = None
+        #: The last queries' covariance products (see :class:`QueryProducts`), or None.
+        self._qp: QueryProducts | None = None
         self._refit()
         self._check_conditioning()
 
@@ -330,9 +365,11 @@ class KMPBase(OnReference):
         for W, buf, m, U, S in snap["inverses"]:
             W._buf, W._m, W.U, W.S = buf, m, U, S
             W.hold = False
-            W.tb = None
+            W.touch()
         self._Wm, self._Wc = snap["Wm"], snap["Wc"]
         self._coef = snap["coef"]
+        self._qp = None
+        self._stopped = None
         self._next_id, self.n_refits, self._residual, self._cov_residual = snap["scalars"]
 
     def _release(self, snap: dict[str, Any]) -> bool:
@@ -437,7 +474,13 @@ class KMPBase(OnReference):
         return out.reshape(X.shape)
 
     def _refine(
-        self, W: SymmetricInverse, lam: float, b: FloatArray, x: FloatArray, may_stop: bool = False
+        self,
+        W: SymmetricInverse,
+        lam: float,
+        b: FloatArray,
+        x: FloatArray,
+        may_stop: bool = False,
+        known: tuple[FloatArray, FloatArray] | None = None,
     ) -> FloatArray:
         """One step of iterative refinement of ``x ~ (K + lambda Sigma)^-1 b`` with the inverse W.
 
@@ -447,12 +490,21 @@ class KMPBase(OnReference):
         residual before refinement, ``max|b - M x| / max|b|``, is kept in ``_residual``: it
         measures how well W inverts M on this right-hand side. ``may_stop``: ``x`` may already be
         accurate (not a plain product with W); it is returned as is when its componentwise
-        backward error is at the rounding level.
+        backward error is at the rounding level; ``known`` gives its residual ``b - M x`` and
+        ``|M| |x|``, computed exactly by the caller (an O(n D) update of the previous solve's, see
+        :mod:`ikmp.instant`). ``_stopped`` records those of a solution returned unrefined.
         """
-        r = b - self._matvec(lam, x)
+        self._stopped = None
+        if known is None:
+            r = b - self._matvec(lam, x)
+        else:
+            r = known[0]
         self._residual = _relative(r, b)
-        if may_stop and _backward_error(r, self._matvec(lam, x, absolute=True), b) <= BACKWARD_EPS:
-            return x  # as accurate as a Cholesky solve: refinement would not improve it
+        if may_stop:
+            Mx_abs = self._matvec(lam, x, absolute=True) if known is None else known[1]
+            if _backward_error(r, Mx_abs, b) <= BACKWARD_EPS:
+                self._stopped = (r, Mx_abs)
+                return x  # as accurate as a Cholesky solve: refinement would not improve it
         x = x + W.dot(r)
         # Ill-conditioned set: refinement converges with rate ~ the residual; two more steps
         # bring the solution to the accuracy of a direct solve.
@@ -505,13 +557,44 @@ class KMPBase(OnReference):
         chunk = max(1, int(2**21 // (D * n * D)))
         with np.errstate(over="ignore", invalid="ignore"):
             mean = kq @ self._coef.reshape(n, D)
-            if Q <= chunk:  # one batch: its products with B are cached for the next predict
-                cov[:] = self._quadratic_form(kq, self._cached_TB(Sq, kq))
+            if Q <= chunk:  # one batch: its products are kept for the next predict
+                qp = self._query_products(Sq, kq)
+                cov[:] = self._quadratic_form(kq, qp.T, qp.R)
+                self._qp = qp
             else:
                 for q0 in range(0, Q, chunk):
-                    cov[q0 : q0 + chunk] = self._quadratic_form(kq[q0 : q0 + chunk])
+                    kc = kq[q0 : q0 + chunk]
+                    T = self._Wc.dot_kron(kc, D).reshape(-1, n * D)
+                    R = self._cov_rhs_residual(kc, T)
+                    cov[q0 : q0 + chunk] = self._quadratic_form(kc, T, R)
             cov = self.alpha * (np.eye(D)[None] - cov)
         return _finite_prediction(mean), _finite_prediction(cov)
+
+    def _query_products(self, Sq: FloatArray, kq: FloatArray) -> QueryProducts:
+        """``T = W_c (kq (x) I)`` and its exact residual ``R`` at queries ``Sq``.
+
+        The last call's, when the covariance inverse has not changed since or its changes were
+        followed (:meth:`_valid_products`); else ``B_c``'s part from :meth:`_cached_TB` and the
+        residual from the kernel cache.
+        """
+        qp = self._valid_products()
+        if qp is not None and qp.kq.shape == kq.shape and np.array_equal(qp.kq, kq):
+            if np.array_equal(qp.Sq, Sq):
+                return qp
+        W, D = self._Wc, self.output_dim
+        T = W.dot_kron(kq, D, self._cached_TB(Sq, kq)).reshape(kq.shape[0] * D, -1)
+        return QueryProducts(Sq.copy(), kq, T, self._cov_rhs_residual(kq, T), W, W.version)
+
+    def _valid_products(self) -> QueryProducts | None:
+        """The kept query products if they hold for the current covariance inverse."""
+        qp = self._qp
+        if qp is not None and qp.W is self._Wc and qp.version == self._Wc.version:
+            return qp
+        return None
+
+    def _cov_rhs_residual(self, kq: FloatArray, T: FloatArray) -> FloatArray:
+        """``R = k*^T - (K + lambda_c Sigma) T`` in the layout of T, ``(Q D, n D)``."""
+        return _kron_rhs(kq, self.output_dim) - self._matvec(self.lambda_cov, T.T).T
 
     def _cached_TB(self, Sq: FloatArray, kq: FloatArray) -> FloatArray:
         """``B_c (kq (x) I)`` of the covariance inverse for queries ``Sq``, from the last call's.
@@ -538,24 +621,18 @@ class KMPBase(OnReference):
         W.tb = (Sq.copy(), kq.copy(), TB)
         return TB
 
-    def _quadratic_form(self, kq: FloatArray, TB: FloatArray | None = None) -> FloatArray:
+    def _quadratic_form(self, kq: FloatArray, T: FloatArray, R: FloatArray) -> FloatArray:
         """``k* (K + lambda_c Sigma)^-1 k*^T`` per query, ``k* = kq[q] (x) I_D``, refined.
 
-        ``T[q, b] = (W k*^T)[:, b]``, O(Q n^2 D^2); one refinement step against the exact matrix
-        follows, O(Q n^2 D^2) (it needs no second pass over W, see the code), and up to two more
-        for the queries whose error bound is past :data:`COV_ERROR_TOL`.
+        ``T[(q, b), :] = (W k*^T)[:, b]`` (O(Q n^2 D^2)) and its exact residual ``R`` (see
+        :meth:`_cov_rhs_residual`) are given; T and R are refined in place. One refinement step
+        against the exact matrix is free (it needs no second pass over W, see the code); up to
+        two more are taken for the queries whose error bound is past :data:`COV_ERROR_TOL`.
         """
         Q, n = kq.shape
         D = self.output_dim
         W, lam = self._Wc, self.lambda_cov
-        T = W.dot_kron(kq, D, TB).reshape(Q * D, n * D)  # rows: (q, b); cols: (i, a)
-        # Right-hand sides k*^T in the same layout: Kt[(q, b), (i, a)] = kq[q, i] delta_ab.
-        Kt4 = np.zeros((Q, D, n, D))
-        idx = np.arange(D)
-        Kt4[:, idx, :, idx] = kq[None, :, :]
-        Kt = Kt4.reshape(Q * D, n * D)
-        R = Kt - self._matvec(lam, T.T).T
-        self._cov_residual = max(self._cov_residual, _relative(R, Kt))
+        self._cov_residual = max(self._cov_residual, _relative(R, kq))  # max|k*^T| = max|kq|
         # After the correction below, the error of query q's quadratic form is exactly
         # R_q^T M^-1 R_q, and since K (x) I is positive semi-definite, M >= lambda blockdiag(Sigma):
         # the error is at most sum_i R_qi^T (lambda Sigma_i)^-1 R_qi, O(n D^3) to evaluate. A
@@ -579,7 +656,7 @@ class KMPBase(OnReference):
                 break
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
             T[rows] += W.rdot(R[rows])
-            R[rows] = Kt[rows] - self._matvec(lam, T[rows].T).T
+            R[rows] = _kron_rhs(kq[ill], D) - self._matvec(lam, T[rows].T).T
         # One more refinement step without reading W: for any T with R = k*^T - M T,
         # k* M^-1 k*^T = k* T + T^T R + R^T M^-1 R (for T = W k*^T, k* T + T^T R = k* (T + W R)).
         T4 = T.reshape(Q, D, n, D)
