@@ -142,18 +142,6 @@ def _finite_prediction(a: FloatArray) -> FloatArray:
     return a
 
 
-def _kron_rhs(kq: FloatArray, D: int) -> FloatArray:
-    """The right-hand sides ``k*^T`` of the covariance solves, ``(Q D, n D)``.
-
-    ``[(q, b), (i, a)] = kq[q, i] delta_ab``: row ``(q, b)`` is column ``b`` of ``kq[q] (x) I_D``.
-    """
-    Q, n = kq.shape
-    Kt4 = np.zeros((Q, D, n, D))
-    idx = np.arange(D)
-    Kt4[:, idx, :, idx] = kq[None, :, :]
-    return Kt4.reshape(Q * D, n * D)
-
-
 @dataclass
 class QueryProducts:
     """The covariance solves at some queries: what a prediction at the same queries reuses.
@@ -470,8 +458,25 @@ class KMPBase(OnReference):
         if absolute:
             Xr, sigma = np.abs(Xr), np.abs(sigma)
         out = (self._K @ Xr.reshape(n, -1)).reshape(Xr.shape)
-        out += lam * np.einsum("iab,ibm->iam", sigma, Xr)
+        out += lam * np.matmul(sigma, Xr)
         return out.reshape(X.shape)
+
+    def _cov_rhs_residual(self, kq: FloatArray, T: FloatArray) -> FloatArray:
+        """``R = k*^T - (K + lambda_c Sigma) T`` in the layout of T, ``(Q D, n D)``.
+
+        Row ``(q, b)`` of ``R`` is ``k*_qb - T_qb M`` (M is symmetric): one product with the
+        kernel cache for all rows.
+        """
+        n, D = self._set.n, self.output_dim
+        c = T.shape[0]
+        Xr = np.ascontiguousarray(T.reshape(c, n, D).transpose(1, 2, 0))  # [i, a, (q, b)]
+        MX = (self._K @ Xr.reshape(n, D * c)).reshape(n, D, c)
+        MX += self.lambda_cov * np.matmul(self._set.sigma, Xr)
+        R = -MX.transpose(2, 0, 1).reshape(c, n * D)
+        R4 = R.reshape(kq.shape[0], D, n, D)
+        for a in range(D):
+            R4[:, a, :, a] += kq
+        return R
 
     def _refine(
         self,
@@ -592,10 +597,6 @@ class KMPBase(OnReference):
             return qp
         return None
 
-    def _cov_rhs_residual(self, kq: FloatArray, T: FloatArray) -> FloatArray:
-        """``R = k*^T - (K + lambda_c Sigma) T`` in the layout of T, ``(Q D, n D)``."""
-        return _kron_rhs(kq, self.output_dim) - self._matvec(self.lambda_cov, T.T).T
-
     def _cached_TB(self, Sq: FloatArray, kq: FloatArray) -> FloatArray:
         """``B_c (kq (x) I)`` of the covariance inverse for queries ``Sq``, from the last call's.
 
@@ -640,13 +641,14 @@ class KMPBase(OnReference):
         # (one pass over W), at most two; decided per query, so a result does not depend on the
         # batch.
         P = self._set.precision / lam  # NaN where a covariance is singular: refine
-        trP = np.einsum("iaa->i", P)
+        trP = np.repeat(np.einsum("iaa->i", P), D)  # per column (i, a) of R
         ill = np.arange(Q)
         for _ in range(2):
-            Ri = R.reshape(Q, D, n, D)[ill]
+            rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
+            Rr = R if ill.size == Q else R[rows]
             # First the looser sum_i trace(P_i) |R_qi|^2 (a few flops a value), then the bound
             # itself for the queries that one does not clear.
-            ill = ill[~(((Ri * Ri).sum(axis=3) @ trP).max(axis=1) <= COV_ERROR_TOL)]
+            ill = ill[~(((Rr * Rr) @ trP).reshape(-1, D).max(axis=1) <= COV_ERROR_TOL)]
             if not ill.size:
                 break
             Ri = R.reshape(Q, D, n, D)[ill]
@@ -656,12 +658,13 @@ class KMPBase(OnReference):
                 break
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
             T[rows] += W.rdot(R[rows])
-            R[rows] = _kron_rhs(kq[ill], D) - self._matvec(lam, T[rows].T).T
+            R[rows] = self._cov_rhs_residual(kq[ill], T[rows])
         # One more refinement step without reading W: for any T with R = k*^T - M T,
         # k* M^-1 k*^T = k* T + T^T R + R^T M^-1 R (for T = W k*^T, k* T + T^T R = k* (T + W R)).
         T4 = T.reshape(Q, D, n, D)
-        out = np.einsum("qi,qbia->qba", kq, T4)  # [b, c] = k*_c . T_b
-        out += np.einsum("qcm,qbm->qbc", T.reshape(Q, D, -1), R.reshape(Q, D, -1))  # T_c . R_b
+        out = np.matmul(kq[:, None, None, :], T4)[:, :, 0, :]  # [q, b, c] = k*_c . T_b
+        T3 = T.reshape(Q, D, n * D)
+        out += np.matmul(R.reshape(Q, D, n * D), T3.transpose(0, 2, 1))  # [q, b, c] = T_c . R_b
         return 0.5 * (out + out.transpose(0, 2, 1))
 
 
