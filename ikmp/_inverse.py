@@ -54,6 +54,15 @@ def chol_inv(M: FloatArray, what: str) -> FloatArray:
     return out
 
 
+def _blockdiag(A: FloatArray, B: FloatArray) -> FloatArray:
+    """``[[A, 0], [0, B]]`` for square A and B."""
+    a, b = A.shape[0], B.shape[0]
+    out = np.zeros((a + b, a + b))
+    out[:a, :a] = A
+    out[a:, a:] = B
+    return out
+
+
 def padded_square(A: FloatArray, cap: int) -> FloatArray:
     """``A`` (square) copied into the top-left of a zero ``(cap, cap)`` buffer."""
     buf = np.zeros((cap, cap))
@@ -193,12 +202,8 @@ class SymmetricInverse:
     def add(self, U: FloatArray, S: FloatArray) -> bool:
         """``W += U S U^T`` (deferred). Returns True when this folded the correction into B."""
         self.version = next(_versions)
-        r = self.rank
-        S2 = np.zeros((r + S.shape[0], r + S.shape[0]))
-        S2[:r, :r] = self.S
-        S2[r:, r:] = S
-        self.U = np.concatenate([self.U, U], axis=1)
-        self.S = S2
+        self.U = np.concatenate([self.U, U], axis=1) if self.rank else U
+        self.S = _blockdiag(self.S, S)
         if self.rank > self.max_rank and not self.hold:
             self.flush()
             return True
@@ -249,10 +254,19 @@ class SymmetricInverse:
                 np.concatenate([kq, np.zeros((Q, 1))], axis=1),
                 np.concatenate([TB, new], axis=2),
             )
-        self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
         if not coupled:
+            self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
             return False
-        return self.add(np.concatenate([u, np.zeros((D, D))], axis=0), Gamma_inv)
+        # The deferred term u G u^T of the old rows: U and S gain D columns (one copy of U).
+        r = self.rank
+        U = np.zeros((m2, r + D))
+        U[:m, :r] = self.U
+        U[:m, r:] = u
+        self.U = np.empty((m2, 0))  # add() below appends U's columns to an empty correction
+        S = self.S
+        self.S = np.empty((0, 0))
+        folded = self.add(U, _blockdiag(S, Gamma_inv))
+        return folded
 
     def delete(self, j: int, D: int, w: FloatArray | None = None) -> tuple[FloatArray, bool]:
         """Eq. (12): drop block ``j`` in place; the last block moves into slot ``j``.
