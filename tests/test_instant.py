@@ -21,7 +21,10 @@ from kmp_reference import (
     OpGenerator,
     Params,
     check_models,
+    compare,
+    direct_predict,
     one_blas_thread,
+    order_floor,
     run_sequence,
     synthetic_reference,
     worst,
@@ -252,3 +255,151 @@ def test_narrow_kernel_truncated_updates_equal_direct_solve(
     assert models["iKMP"].n_refits <= 3  # type: ignore[attr-defined]  # the build, and the guard
     for kind in KINDS:
         assert counts.get(kind, 0) >= 5, (kind, counts)
+
+
+# ----------------------------------------------------------------------------- decoupled points
+def test_decoupled_points_follow_residual_and_products(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Points that the truncated inverse couples to no other (beyond the reference, far apart
+    against the kernel): appending and deleting them follows the mean solve's exact residual
+    and the last queries' covariance products in O(N D), without a product with the kernel
+    cache; interleaved coupled updates (reference replacements) drop what they cannot follow.
+    Every prediction at the fixed queries equals the direct solve, including a desired mean of
+    1e150 (its terms dominate the residual's rows: the deletion recomputes them)."""
+    from ikmp.kmp import KMPBase
+
+    calls = {"matvec": 0, "cov": 0}
+    for name, key in (("_matvec", "matvec"), ("_cov_rhs_residual", "cov")):
+        orig = getattr(KMPBase, name)
+
+        def spy(self, *a, _orig=orig, _key=key, **k):  # type: ignore[no-untyped-def]
+            calls[_key] += 1
+            return _orig(self, *a, **k)
+
+        monkeypatch.setattr(KMPBase, name, spy)
+    rng, s, mu, _, ref = _problem(40, 1, 3, seed=7)
+    span = float(s[-1, 0] - s[0, 0])
+    p = Params(kh=4000.0 / span**2, lambda_mean=1.0, lambda_cov=0.5)
+    m = ikmp.InstantKMP(ref, **p.kwargs())
+    q = np.concatenate([s[::7, 0], s[-1, 0] + span * np.array([0.2, 0.45, 0.7])])
+    slots = s[-1, 0] + span * np.arange(0.2, 1.25, 0.125)  # beyond the reference, far apart
+    live: dict[int, float] = {}
+    fast = checked = 0
+    for i in range(120):
+        free = [x for x in slots if x not in live.values()]
+        r = rng.random()
+        if r < 0.1:  # a coupled update: a reference point replaced (and later restored)
+            j = int(rng.integers(len(s)))
+            vid = m.add_via_point(s[j, 0], mu[j] + 0.1 * rng.standard_normal(3), 1e-9)
+            live[vid] = float(s[j, 0])
+            coupled = True
+        elif (r < 0.6 or not live) and free:
+            x = float(free[rng.integers(len(free))])
+            mean = 1e150 if i == 60 else 1.0
+            vid = m.add_via_point(x, mean * rng.standard_normal(3), 10.0 ** rng.uniform(-9, -3))
+            live[vid] = x
+            coupled = False
+        else:
+            vid = list(live)[int(rng.integers(len(live)))]
+            coupled = live.pop(vid) <= s[-1, 0]
+            m.remove_via_point(vid)
+        before = dict(calls)
+        pred = m.predict(q)
+        if not coupled and before == calls:
+            fast += 1
+        act = m.active_set()
+        sa, ma, ca = act.s, act.mu, act.sigma
+        floor = order_floor(sa, ma, ca, q, p, rng)
+        c = compare(pred, direct_predict(sa, ma, ca, q, p), floor, p.alpha)
+        assert c.ok, f"op {i}: {c}"
+        checked += 1
+    assert checked == 120
+    # A desired mean of 1e150 next to the reference: its kernel value to the last reference
+    # point (~1e-70) is dropped from the inverse, yet times 1e150 it dominates that row of the
+    # exact residual, so the append is refined and the deletion recomputes the residual.
+    for vid in list(live):
+        m.remove_via_point(vid)
+    m.predict(q)
+    vid = m.add_via_point(s[-1, 0] + 0.2 * span, 1e150 * np.ones(3), 1e-9)
+    for _ in range(2):
+        act = m.active_set()
+        want = direct_predict(act.s, act.mu, act.sigma, q, p)
+        floor = order_floor(act.s, act.mu, act.sigma, q, p, rng)
+        c = compare(m.predict(q), want, floor, p.alpha)
+        assert c.ok, c
+        if m.n_points > len(s):
+            m.remove_via_point(vid)
+    # Most decoupled operations took the O(N D) paths (not those right after a coupled one).
+    assert fast > 50, fast
+    assert m.n_refits == 1
+
+
+def test_decoupled_updates_match_the_bordered_matrix() -> None:
+    """The O(N D) updates of a solve's residual and of the query products, against residuals
+    computed from the bordered (appended) or reduced (deleted) matrix itself, with couplings
+    far from negligible (the formulas are exact; in use the couplings are truncated values)."""
+    from ikmp._inverse import SymmetricInverse
+    from ikmp.instant import (
+        appended_products,
+        appended_residual,
+        deleted_products,
+        deleted_residual,
+    )
+    from ikmp.kmp import QueryProducts
+
+    rng = np.random.default_rng(3)
+    n, D, Q, lam = 6, 2, 3, 0.7
+    s = np.sort(rng.uniform(0, 3, n + 1))
+    K = np.exp(-(np.subtract.outer(s, s) ** 2))
+    A = rng.standard_normal((n + 1, D, D))
+    sigma = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(D)
+    M = np.kron(K, np.eye(D))
+    for i in range(n + 1):
+        M[i * D : (i + 1) * D, i * D : (i + 1) * D] += lam * sigma[i]
+    m0 = n * D
+    Mo, G, k = M[:m0, :m0], M[m0:, m0:], K[n, :n]
+    b = rng.standard_normal((n + 1) * D)
+    coef = rng.standard_normal(m0)
+    r, a = b[:m0] - Mo @ coef, np.abs(Mo) @ np.abs(coef)
+    y = rng.standard_normal(D)
+    x = np.concatenate([coef, y])
+    got = appended_residual(r, a, coef, k, y, G, b[m0:])
+    np.testing.assert_allclose(got[0], b - M @ x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[1], np.abs(M) @ np.abs(x), rtol=1e-12)
+    # Deleting slot j of the bordered set: the last slot (n) moves into j.
+    j = 2
+    idx = np.arange(n + 1)
+    idx[j] = n
+    idx = idx[:n]
+    rows = (idx[:, None] * D + np.arange(D)).reshape(-1)
+    Mr, br = M[np.ix_(rows, rows)], b[rows]
+    kj = K[j].copy()
+    kj[j] = 0.0
+    out = deleted_residual(b - M @ x, np.abs(M) @ np.abs(x), x, kj, j)
+    assert out is not None
+    xr, (rr, ar) = out
+    np.testing.assert_array_equal(xr, x[rows])
+    np.testing.assert_allclose(rr, br - Mr @ xr, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ar, np.abs(Mr) @ np.abs(xr), rtol=1e-12)
+    # Query products: R = k*^T - M T in the (Q D, n D) layout, before and after.
+    kq = rng.uniform(0, 1, (Q, n + 1))
+
+    def rhs(kq_: np.ndarray) -> np.ndarray:
+        return np.einsum("qi,ab->qbia", kq_, np.eye(D)).reshape(Q * D, -1)
+
+    W = SymmetricInverse(np.eye(m0))
+    T = rng.standard_normal((Q * D, m0))
+    qp = QueryProducts(np.zeros((Q, 1)), kq[:, :n], T, rhs(kq[:, :n]) - T @ Mo, W, W.version)
+    Gamma_inv = np.linalg.inv(G)
+    new = appended_products(qp, k, kq[:, n], Gamma_inv, G, W)
+    np.testing.assert_array_equal(new.kq, kq)
+    Tn = new.T.reshape(Q, D, n + 1, D)[:, :, n]
+    np.testing.assert_allclose(Tn, kq[:, n, None, None] * Gamma_inv.T[None], rtol=1e-14)
+    np.testing.assert_allclose(new.R, rhs(kq) - new.T @ M, rtol=1e-12, atol=1e-12)
+    dele = deleted_products(new, kj, j, W)
+    np.testing.assert_array_equal(dele.kq, kq[:, idx])
+    np.testing.assert_array_equal(dele.T, new.T[:, rows])
+    np.testing.assert_allclose(dele.R, rhs(kq[:, idx]) - dele.T @ Mr, rtol=1e-12, atol=1e-12)
+    # A deleted point whose terms dominate a row is left to the caller (no cancellation).
+    x_big = x.copy()
+    x_big[j * D : (j + 1) * D] = 1e12
+    assert deleted_residual(b - M @ x_big, np.abs(M) @ np.abs(x_big), x_big, kj, j) is None
