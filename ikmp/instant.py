@@ -38,6 +38,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import ArrayLike
 
 from ._blas import one_thread
@@ -132,7 +133,7 @@ def appended_residual(
     return np.concatenate([r_old.reshape(-1), r_new]), np.concatenate([a_old.reshape(-1), a_new])
 
 
-def _without(n: int, j: int) -> FloatArray:
+def _without(n: int, j: int) -> npt.NDArray[np.intp]:
     """Slot order after deleting slot ``j`` of ``n`` (the last slot moves into ``j``)."""
     idx = np.arange(n)
     idx[j] = n - 1
@@ -553,10 +554,13 @@ class InstantKMP(KMPBase):
                 G = np.eye(D) + self.lambda_mean * plan.sigma
                 known = appended_residual(*mres, coef_old, k, y, G, plan.mu)
         else:
-            x, known = None, None
+            known = None
+            kept = None
             if plan.kind == "delete" and mres is not None and _decoupled(prepared[0][0], J):
-                x, known = deleted_residual(*mres, coef_old, k, j) or (None, None)
-            if x is None:
+                kept = deleted_residual(*mres, coef_old, k, j)
+            if kept is not None:  # the old solution without slot j, its residual known
+                x, known = kept
+            else:
                 x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
         may_stop = known is not None or plan.kind == "append"
         self._coef = self._refine(Wm, self.lambda_mean, mu, x, may_stop, known)

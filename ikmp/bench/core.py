@@ -19,7 +19,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from .. import datasets
-from ..instant import InstantKMP
+from ..instant import InstantKMP, kernel_support
 from ..kernels import rbf
 from ..kmp import kmp_matrix
 from ..mixture import MixtureKMP
@@ -146,6 +146,74 @@ def replace_sweep(ns: list[int], repeats: int, progress: bool) -> list[dict[str,
     return out
 
 
+def _evict(buf: np.ndarray) -> None:
+    """Stream a buffer larger than the caches through them (the same start for every method)."""
+    buf += 1.0
+
+
+def _bare_passes(models: list[InstantKMP], s_bar: np.ndarray) -> None:
+    """The memory passes any exact incremental update makes, and nothing else.
+
+    For each (local) model: the product of both inverses with the new point's kernel row,
+    read over its support (``u = W E``, eq. 15), and one product of the mean inverse with a
+    vector (the refinement step). Supports as the update truncates them for a point with
+    ``sigma_bar = 1e-9 I``.
+    """
+    for m in models:
+        k = rbf(m._set.s, s_bar[None, :], m.kh)[:, 0]
+        max_trace = max(float(np.einsum("iaa->i", m._set.precision).max()), D_CORE / 1e-9)
+        for W, lam in m._mats():
+            W.dot_kron_B(kernel_support(k, max_trace, lam)[None, :], D_CORE)
+        m._Wm.dot(np.ones(m._Wm.size))
+
+
+def mixture_bench(n: int, repeats: int) -> dict[str, Any]:
+    """MiKMP (M = 4) against iKMP adding a via-point (+ first prediction), both kinds of eq. (5).
+
+    At a reference input (a replacement in iKMP and in one local model, appends in the others)
+    and halfway between two (an append everywhere); each method starts from the same cache
+    eviction. Beside them, the bare memory passes of the updates (:func:`_bare_passes`): the
+    ratio an implementation without any other cost would reach.
+    """
+    check_memory(6 * dense_bytes(n, D_CORE), f"the mixture benchmark at N={n}")
+    ref = core_reference(n)
+    q = _query(ref)
+    scale = float(np.linalg.norm(np.ptp(ref.mu, axis=0)))
+    ik = InstantKMP(ref, **HYPER)
+    mi = MixtureKMP(ref, n_models=4, **HYPER)
+    big = np.zeros(min(2**25, max(2**20, 5 * dense_bytes(n, D_CORE))))  # <= 256 MiB
+    kinds = ("replace", "append")
+    samples: dict[str, list[float]] = {
+        f"{who}_{kind}": [] for who in ("iKMP", "MiKMP") for kind in (*kinds, "passes")
+    }
+    refits0 = (ik.n_refits, mi.n_refits)
+    for j in _slots(n, repeats):
+        for kind in kinds:
+            s_bar = ref.s[j] if kind == "replace" else 0.5 * (ref.s[j] + ref.s[j + 1])
+            for label, model in (("iKMP", ik), ("MiKMP", mi)):
+                _evict(big)
+                with stopwatch() as sw:
+                    vid = model.add_via_point(s_bar, ref.mu[j] + 0.01 * scale, 1e-9)
+                    model.predict(q)
+                samples[f"{label}_{kind}"].append(sw.elapsed)
+                model.remove_via_point(vid)
+        for label, models in (("iKMP", [ik]), ("MiKMP", mi.models)):
+            _evict(big)
+            with stopwatch() as sw:
+                _bare_passes(models, ref.s[j])  # type: ignore[arg-type]
+            samples[f"{label}_passes"].append(sw.elapsed)
+    res: dict[str, Any] = {"N": n, "D": D_CORE, "Q": N_QUERY, **HYPER}
+    res["refits_during_timing"] = [ik.n_refits - refits0[0], mi.n_refits - refits0[1]]
+    mi.close()
+    del ik, mi, big
+    gc.collect()
+    for key, xs in samples.items():
+        res[key] = stats(xs)
+    for kind in (*kinds, "passes"):
+        res[f"ratio_{kind}"] = ratio(res[f"iKMP_{kind}"], res[f"MiKMP_{kind}"])
+    return res
+
+
 def move_bench(n: int, repeats: int) -> dict[str, Any]:
     """``move_via_point`` + ``predict_mean`` (iKMP) against a mean-matrix Cholesky refit."""
     check_memory(4 * dense_bytes(n, D_CORE), f"the move benchmark at N={n}")
@@ -244,6 +312,7 @@ def run(
     """The whole core benchmark."""
     all_n = sorted(set(ns) | {mixture_n})
     sweep = replace_sweep(all_n, repeats, progress)
+    mixture = mixture_bench(mixture_n, repeats)
     move = move_bench(move_n, repeats)
     writing = tasks.run_task(
         "writing", tasks.writing_settings(), tasks.TABLE_I_METHODS, task_repeats, progress
@@ -279,10 +348,16 @@ def run(
     checks.append(
         check(f"iKMP move vs refit, N={move_n}", move["speedup"], 1000.0, ">=", "issue 2")
     )
-    mix = by_n[mixture_n]
-    checks.append(
-        check(f"MiKMP (M=4) add vs iKMP, N={mixture_n}", mix["MiKMP_vs_iKMP"], 3.0, ">=", "issue 2")
-    )
+    for kind, where in (("replace", "at a reference input"), ("append", "between two")):
+        checks.append(
+            check(
+                f"MiKMP (M=4) adding a via-point {where} vs iKMP, N={mixture_n}",
+                mixture[f"ratio_{kind}"],
+                3.0,
+                ">=",
+                "issue 2",
+            )
+        )
     for name in ("KMP", "iKMP", "MiKMP"):
         worst = max(e["adaptation_max"] for e in writing["methods"][name]["errors"].values())
         checks.append(
@@ -297,6 +372,7 @@ def run(
     return {
         "bench": "core",
         "replace": sweep,
+        "mixture": mixture,
         "move": move,
         "writing_table_I": writing,
         "memory": memory,
@@ -347,6 +423,33 @@ def markdown(res: dict[str, Any]) -> str:
             rows,
         )
     )
+    mx = res["mixture"]
+    lines += [
+        "",
+        f"MiKMP (M=4) against iKMP adding a via-point at N={mx['N']} (+ first prediction; "
+        "each timing after the same cache eviction; refits during timing "
+        f"{mx['refits_during_timing'][0]}/{mx['refits_during_timing'][1]}):",
+        "",
+        md_table(
+            ["via-point", "iKMP", "MiKMP", "iKMP / MiKMP"],
+            [
+                [
+                    label,
+                    fmt_stat(mx[f"iKMP_{k}"]),
+                    fmt_stat(mx[f"MiKMP_{k}"]),
+                    fmt_ratio(mx[f"ratio_{k}"]),
+                ]
+                for k, label in (
+                    ("replace", "at a reference input (eq. 5 replaces)"),
+                    ("append", "halfway between two (eq. 5 appends)"),
+                    (
+                        "passes",
+                        "bare memory passes of the update (u = W E, both inverses; one W v)",
+                    ),
+                )
+            ],
+        ),
+    ]
     mv = res["move"]
     lines += [
         "",
