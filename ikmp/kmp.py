@@ -10,6 +10,7 @@ incrementally.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -109,12 +110,22 @@ def _relative(r: FloatArray, b: FloatArray) -> float:
     return err / scale if scale > 0 else (0.0 if err == 0 else np.inf)
 
 
-#: Componentwise backward error at which a solve is not refined further (LAPACK's ``xPORFS``
-#: stops at the machine epsilon): the solution is then exact for a matrix and right-hand side
-#: that differ from the true ones by a few units in the last place of every entry, better than
-#: a (normwise backward stable) Cholesky solve. Componentwise, not normwise: a desired mean many
-#: orders of magnitude above the others leaves the small rows' residuals invisible in a norm.
-BACKWARD_EPS = 4 * float(np.finfo(np.float64).eps)
+_EPS = float(np.finfo(np.float64).eps)
+
+
+def backward_tolerance(m: int) -> float:
+    """Componentwise backward error at which a solve of size ``m`` is not refined further.
+
+    ``max(4, sqrt(m)) eps``: the rounding level of the residual ``b - M x`` itself, whose
+    computed rows carry errors up to ``m eps (|M| |x| + |b|)`` (Higham's bound; ``sqrt(m) eps``
+    typically), so refinement in working precision cannot bring the computed backward error
+    reliably below it (LAPACK's ``xPORFS`` stops at ``eps`` or when a step no longer halves it).
+    The solution is then exact for a matrix and right-hand side that differ from the true ones
+    by that much relatively in every entry: better than a (normwise backward stable) Cholesky
+    solve. Componentwise, not normwise: a desired mean many orders of magnitude above the others
+    leaves the small rows' residuals invisible in a norm.
+    """
+    return max(4.0, math.sqrt(m)) * _EPS
 
 
 def _backward_error(r: FloatArray, Mx_abs: FloatArray, b: FloatArray) -> float:
@@ -507,7 +518,7 @@ class KMPBase(OnReference):
         self._residual = _relative(r, b)
         if may_stop:
             Mx_abs = self._matvec(lam, x, absolute=True) if known is None else known[1]
-            if _backward_error(r, Mx_abs, b) <= BACKWARD_EPS:
+            if _backward_error(r, Mx_abs, b) <= backward_tolerance(b.shape[0]):
                 self._stopped = (r, Mx_abs)
                 return x  # as accurate as a Cholesky solve: refinement would not improve it
         x = x + W.dot(r)
