@@ -14,12 +14,17 @@ problem is ill-conditioned (a smooth kernel and ``sigma_bar = 1e-9 I``): removin
 subtracts two huge terms. Every solve through the inverse is therefore refined against the exact
 ``K + lambda Sigma`` (a product with the cached N x N scalar kernel matrix, never the dense
 matrix), which brings predictions to the accuracy of a direct solve: one step, none when the
-componentwise backward error is already at the rounding level (LAPACK's stopping rule; an append
-solved by block elimination on the previous solution, for a point the others barely see), more
-for an ill-conditioned set (see :mod:`ikmp.kmp`). Because the inverse only has to precondition
-refinement, kernel values of a new point too small to matter are dropped
-(:func:`kernel_support`, a residual of at most ~1e-13 added): an update reads only the rows of
-the inverse for the points the new one sees.
+componentwise backward error is already at the rounding level of the residual
+(:func:`ikmp.kmp.backward_tolerance`; an append solved by block elimination on the previous
+solution, for a point the others barely see), more for an ill-conditioned set (see
+:mod:`ikmp.kmp`). Because the inverse only has to precondition refinement, kernel values of a new
+point too small to matter are dropped (:func:`kernel_support`, a residual of at most ~1e-13
+added): an update reads only the rows of the inverse for the points the new one sees. A point
+that none sees (a far local model of a mixture) is appended and deleted in O(N D): the inverse
+gains or loses a diagonal block, and the exact residual of the mean solve and the last queries'
+covariance products (:class:`~ikmp.kmp.QueryProducts`) are updated from the exact kernel
+values (:func:`appended_residual`, :func:`appended_products` and their deletions) instead of
+being recomputed with the kernel cache.
 
 Drift guard. Every ``check_every`` operations the model measures the relative residual
 ``||(K + lambda Sigma) W v - v|| / ||v||`` of each inverse ``W`` on a random probe ``v``, and every
