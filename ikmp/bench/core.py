@@ -13,13 +13,16 @@ from __future__ import annotations
 
 import gc
 import tracemalloc
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from .. import datasets
-from ..instant import InstantKMP, kernel_support
+from .._inverse import SymmetricInverse
+from ..instant import InstantKMP
 from ..kernels import rbf
 from ..kmp import kmp_matrix
 from ..mixture import MixtureKMP
@@ -151,20 +154,46 @@ def _evict(buf: np.ndarray) -> None:
     buf += 1.0
 
 
-def _bare_passes(models: list[InstantKMP], s_bar: np.ndarray) -> None:
-    """The memory passes any exact incremental update makes, and nothing else.
+_PASSES = ("dot", "rdot", "dot_kron_B")
 
-    For each (local) model: the product of both inverses with the new point's kernel row,
-    read over its support (``u = W E``, eq. 15), and one product of the mean inverse with a
-    vector (the refinement step). Supports as the update truncates them for a point with
-    ``sigma_bar = 1e-9 I``.
+
+@contextmanager
+def _recorded_passes() -> Iterator[list[tuple[SymmetricInverse, str, Any]]]:
+    """Record the products with an inverse's dense part ``B`` made inside the block.
+
+    Entries are ``(inverse, method, argument)``: the kernel rows for ``dot_kron_B`` (their
+    support decides which rows of ``B`` are read), the operand's shape for ``dot`` and ``rdot``.
     """
-    for m in models:
-        k = rbf(m._set.s, s_bar[None, :], m.kh)[:, 0]
-        max_trace = max(float(np.einsum("iaa->i", m._set.precision).max()), D_CORE / 1e-9)
-        for W, lam in m._mats():
-            W.dot_kron_B(kernel_support(k, max_trace, lam)[None, :], D_CORE)
-        m._Wm.dot(np.ones(m._Wm.size))
+    log: list[tuple[SymmetricInverse, str, Any]] = []
+    saved = {name: getattr(SymmetricInverse, name) for name in _PASSES}
+
+    def spy(name: str, f: Any) -> Any:
+        def g(self: SymmetricInverse, X: np.ndarray, *a: Any) -> Any:
+            log.append((self, name, X.copy() if name == "dot_kron_B" else X.shape))
+            return f(self, X, *a)
+
+        return g
+
+    try:
+        for name, f in saved.items():
+            setattr(SymmetricInverse, name, spy(name, f))
+        yield log
+    finally:
+        for name, f in saved.items():
+            setattr(SymmetricInverse, name, f)
+
+
+def _replay(log: list[tuple[SymmetricInverse, str, Any]]) -> None:
+    """The recorded products again, alone (operands resized to the inverses' current size)."""
+    for W, name, arg in log:
+        if name == "dot_kron_B":
+            n = W.size // D_CORE
+            kq = arg[:, :n] if arg.shape[1] >= n else np.pad(arg, ((0, 0), (0, n - arg.shape[1])))
+            W.dot_kron_B(kq, D_CORE)
+        elif name == "dot":
+            W.dot(np.ones((W.size, *arg[1:])))
+        else:
+            W.rdot(np.ones((arg[0], W.size)))
 
 
 def mixture_bench(n: int, repeats: int) -> dict[str, Any]:
@@ -172,8 +201,10 @@ def mixture_bench(n: int, repeats: int) -> dict[str, Any]:
 
     At a reference input (a replacement in iKMP and in one local model, appends in the others)
     and halfway between two (an append everywhere); each method starts from the same cache
-    eviction. Beside them, the bare memory passes of the updates (:func:`_bare_passes`): the
-    ratio an implementation without any other cost would reach.
+    eviction. Beside them, the memory passes the replacements made: every product with an
+    inverse's dense part that the update and its prediction made (recorded on an identical
+    untimed update, :func:`_recorded_passes`), replayed alone after the same eviction: the ratio
+    an implementation with no other cost would reach.
     """
     check_memory(6 * dense_bytes(n, D_CORE), f"the mixture benchmark at N={n}")
     ref = core_reference(n)
@@ -197,11 +228,15 @@ def mixture_bench(n: int, repeats: int) -> dict[str, Any]:
                     model.predict(q)
                 samples[f"{label}_{kind}"].append(sw.elapsed)
                 model.remove_via_point(vid)
-        for label, models in (("iKMP", [ik]), ("MiKMP", mi.models)):
+        for label, model in (("iKMP", ik), ("MiKMP", mi)):
+            with _recorded_passes() as log:
+                vid = model.add_via_point(ref.s[j], ref.mu[j] + 0.01 * scale, 1e-9)
+                model.predict(q)
             _evict(big)
             with stopwatch() as sw:
-                _bare_passes(models, ref.s[j])  # type: ignore[arg-type]
+                _replay(log)
             samples[f"{label}_passes"].append(sw.elapsed)
+            model.remove_via_point(vid)
     res: dict[str, Any] = {"N": n, "D": D_CORE, "Q": N_QUERY, **HYPER}
     res["refits_during_timing"] = [ik.n_refits - refits0[0], mi.n_refits - refits0[1]]
     mi.close()
@@ -442,10 +477,7 @@ def markdown(res: dict[str, Any]) -> str:
                 for k, label in (
                     ("replace", "at a reference input (eq. 5 replaces)"),
                     ("append", "halfway between two (eq. 5 appends)"),
-                    (
-                        "passes",
-                        "bare memory passes of the update (u = W E, both inverses; one W v)",
-                    ),
+                    ("passes", "the replacement's products with B alone (replayed)"),
                 )
             ],
         ),
