@@ -40,6 +40,7 @@ also falls back to a refit; both events are logged on the ``ikmp`` logger and co
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -174,23 +175,49 @@ def appended_products(
     Gamma_inv: FloatArray,
     G: FloatArray,
     W: SymmetricInverse,
+    coupled: tuple[FloatArray, ...] | None = None,
+    slot: int | None = None,
 ) -> QueryProducts:
-    """The query products after appending a point that ``W`` couples to no other, O(Q n D^2).
+    """The query products after a point is bordered onto ``M`` (eq. 15), O(Q n D^2).
 
-    ``W`` gains the block ``Gamma^-1`` only (eq. 15 with ``u = 0``), so ``T`` gains the rows
-    ``Gamma^-1 kq_new[q]``; the exact residual follows from ``M``'s new border ``k (x) I_D`` and
-    diagonal block ``G`` (see :class:`~ikmp.kmp.QueryProducts`).
+    Block elimination on the kept ``T``: with ``u = W E~`` and ``Gamma`` of eq. (15) (``E~``
+    the truncated coupling the inverse used), the new point's rows are
+    ``tau^T = (k*_new^T - T E~) Gamma^-T`` and the others ``T - tau^T u^T``, as ``W_new k*^T``
+    would give; the exact residual follows from ``M``'s new border ``k (x) I_D`` (exact kernel
+    values) and diagonal block ``G``, and from ``M u`` (see :class:`~ikmp.kmp.QueryProducts`).
+
+    ``coupled``: ``(k~, u, M u)``, or None for a point the inverse couples to no other
+    (``u = 0``). ``slot``: the slot the point takes after a deletion there
+    (:func:`deleted_products` with ``keep_slot``), else it is appended.
     """
     Q, n = qp.kq.shape
     D = G.shape[0]
     T4 = qp.T.reshape(Q, D, n, D)
-    Tn = kq_new[:, None, None] * Gamma_inv.T[None]  # [q, b, a] = Gamma^-1[a, b] kq_new[q]
-    R4 = qp.R.reshape(Q, D, n, D) - k[None, None, :, None] * Tn[:, :, None, :]
-    Rn = kq_new[:, None, None] * np.eye(D) - np.einsum("i,qbia->qba", k, T4) - Tn @ G.T
+    rhs = kq_new[:, None, None] * np.eye(D)  # [q, b, a]: k*_new^T in the rows' layout
+    T, R = qp.T, qp.R
+    if coupled is not None:
+        kt, u, Mu = coupled
+        rhs = rhs - np.einsum("i,qbia->qba", kt, T4)
+    tau = rhs @ Gamma_inv.T  # [q, b, a] = (k*_new^T - T E~) Gamma^-T
+    if coupled is not None:
+        tf = tau.reshape(Q * D, D)
+        T = T - tf @ u.T
+        R = R + tf @ Mu.T
+        T4 = T.reshape(Q, D, n, D)
+    R4 = R.reshape(Q, D, n, D) - k[None, None, :, None] * tau[:, :, None, :]
+    Rn = kq_new[:, None, None] * np.eye(D) - np.einsum("i,qbia->qba", k, T4) - tau @ G.T
+    if slot is not None:
+        if coupled is None:  # T4 is still a view of the kept products
+            T4 = T4.copy()
+        T4[:, :, slot] = tau
+        R4[:, :, slot] = Rn
+        kq = qp.kq.copy()
+        kq[:, slot] = kq_new
+        return QueryProducts(qp.Sq, kq, T4.reshape(Q * D, -1), R4.reshape(Q * D, -1), W, W.version)
     return QueryProducts(
         qp.Sq,
         np.concatenate([qp.kq, kq_new[:, None]], axis=1),
-        np.concatenate([T4, Tn[:, :, None, :]], axis=2).reshape(Q * D, -1),
+        np.concatenate([T4, tau[:, :, None, :]], axis=2).reshape(Q * D, -1),
         np.concatenate([R4, Rn[:, :, None, :]], axis=2).reshape(Q * D, -1),
         W,
         W.version,
@@ -198,16 +225,39 @@ def appended_products(
 
 
 def deleted_products(
-    qp: QueryProducts, k: FloatArray, j: int, W: SymmetricInverse
+    qp: QueryProducts,
+    k: FloatArray,
+    j: int,
+    W: SymmetricInverse,
+    coupled: tuple[FloatArray, ...] | None = None,
+    keep_slot: bool = False,
 ) -> QueryProducts:
-    """The query products after deleting slot ``j``, which ``W`` coupled to no other, O(Q n D^2).
+    """The query products after deleting slot ``j`` (eq. 12), O(Q n D^2).
 
-    ``k`` is the deleted point's exact coupling column (``k[j] = 0``).
+    Block elimination on the kept ``T``: ``T_r - T_J W_JJ^-T w_r^T`` for the kept rows ``r``
+    (``w = W[:, J]``), as the downdated inverse would give; the exact residual gains the deleted
+    point's coupling ``k (x) I_D`` (``k[j] = 0``) times ``T_J`` and ``M_rr w_r`` times the
+    correction. ``coupled``: ``(w, W_JJ^-1, M w)`` with ``w`` zero in block ``J``, or None for a
+    point the inverse couples to no other. The last slot moves into ``j``, unless ``keep_slot``
+    (a replacement: slot ``j`` is left zero for :func:`appended_products`).
     """
     Q, n = qp.kq.shape
     D = qp.T.shape[0] // Q
     T4 = qp.T.reshape(Q, D, n, D)
-    R4 = qp.R.reshape(Q, D, n, D) + k[None, None, :, None] * T4[:, :, j, None, :]
+    TJ = T4[:, :, j, :]
+    R4 = qp.R.reshape(Q, D, n, D) + k[None, None, :, None] * TJ[:, :, None, :]
+    if coupled is not None:
+        w, WJJ_inv, Mw = coupled
+        Z = (TJ @ WJJ_inv.T).reshape(Q * D, D)  # T_J W_JJ^-T
+        T4 = (qp.T - Z @ w.T).reshape(Q, D, n, D)
+        R4 = (R4.reshape(Q * D, -1) + Z @ Mw.T).reshape(Q, D, n, D)
+    if keep_slot:
+        T4 = T4.copy() if coupled is None else T4
+        T4[:, :, j] = 0.0
+        R4[:, :, j] = 0.0
+        return QueryProducts(
+            qp.Sq, qp.kq, T4.reshape(Q * D, -1), R4.reshape(Q * D, -1), W, W.version
+        )
     idx = _without(n, j)
     return QueryProducts(
         qp.Sq,
@@ -322,10 +372,48 @@ class InstantKMP(KMPBase):
         self._Bmu, self._columns = Bmu, columns
 
     def _release(self, snap: dict[str, Any]) -> bool:
+        qp = self._valid_products()
         folded = super()._release(snap)
         if folded:
             self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
+        if qp is not None:  # a fold rewrites W's parts, not W: the products still hold
+            self._qp = replace(qp, version=self._Wc.version)
         return folded
+
+    def _follow_products(
+        self,
+        plan: Plan,
+        prepared: list[tuple[FloatArray, FloatArray]],
+        supports: list[FloatArray],
+        J: slice,
+    ) -> tuple[FloatArray, ...] | None:
+        """What the query products need from the system before an update (see
+        :func:`appended_products` and :func:`deleted_products`): products of the covariance
+        matrix ``M`` with the update's columns of the inverse, one kernel-cache product with
+        ``D`` (``2 D`` for a replacement) columns instead of ``Q D`` at the next prediction.
+        None when the inverse couples the point to no other."""
+        X, Y = prepared[-1]
+        D = J.stop - J.start
+        lam = self.lambda_cov
+        if plan.kind == "append":
+            if not supports[-1].any():
+                return None
+            return (supports[-1], X, self._matvec(lam, X))
+        if plan.kind == "delete":
+            if _decoupled(X, J):
+                return None
+            w = X.copy()
+            w[J] = 0.0
+            return (
+                w,
+                chol_inv(X[J], "the removed block of the inverse (eq. 12)"),
+                self._matvec(lam, w),
+            )
+        # A replacement: U = [w, v] and C = blockdiag(-W_JJ^-1, Gamma^-1) (replace_factors).
+        wu = X.copy()
+        wu[J] = 0.0
+        M_wu = self._matvec(lam, wu)
+        return (wu[:, :D], -Y[:D, :D], M_wu[:, :D], wu[:, D:], M_wu[:, D:])
 
     def _mean_residual(self) -> tuple[FloatArray, FloatArray] | None:
         """Exact ``(mu - M coef, |M| |coef|)`` of the current coefficients, when known."""
@@ -512,9 +600,12 @@ class InstantKMP(KMPBase):
         # follow in O(n D): the mean solve's residual and the last queries' products.
         mres, qp = self._mean_residual(), self._valid_products()
         coef_old = self._coef
-        if plan.kind == "delete":
-            k = self._K[j, :].copy()  # the exact coupling column of the deleted point
-            k[j] = 0.0
+        if plan.kind != "append":
+            k_old = self._K[j, :].copy()  # the exact coupling column of the point leaving slot j
+            k_old[j] = 0.0
+            if plan.kind == "delete":
+                k = k_old
+        follow = self._follow_products(plan, prepared, supports, J) if qp is not None else None
         self._kernel_update(plan)
         self._set.commit(plan, point, None if plan.kind == "delete" else P_new)
         self._columns.clear()
@@ -571,13 +662,21 @@ class InstantKMP(KMPBase):
         self._coef = self._refine(Wm, self.lambda_mean, mu, x, may_stop, known)
         self._mres = None if self._stopped is None else (self._coef, Wm.version, *self._stopped)
         self._qp = None
-        if qp is not None and plan.kind == "append" and not supports[-1].any():
-            assert plan.s is not None and plan.sigma is not None
-            G = np.eye(D) + self.lambda_cov * plan.sigma
-            kq_new = rbf(qp.Sq, plan.s[None, :], self.kh)[:, 0]
-            self._qp = appended_products(qp, k, kq_new, prepared[-1][1], G, self._Wc)
-        elif qp is not None and plan.kind == "delete" and _decoupled(prepared[-1][0], J):
-            self._qp = deleted_products(qp, k, j, self._Wc)
+        if qp is not None:
+            Wc = self._Wc
+            if plan.kind == "delete":
+                self._qp = deleted_products(qp, k, j, Wc, follow)
+            else:
+                assert plan.s is not None and plan.sigma is not None
+                G = np.eye(D) + self.lambda_cov * plan.sigma
+                kq_new = rbf(qp.Sq, plan.s[None, :], self.kh)[:, 0]
+                Gamma_inv = prepared[-1][1] if plan.kind == "append" else prepared[-1][1][D:, D:]
+                if plan.kind == "replace":  # eq. (12) at slot j, then eq. (15) into it
+                    assert follow is not None
+                    qp = deleted_products(qp, k_old, j, Wc, follow[:3], keep_slot=True)
+                    follow = (supports[-1], *follow[3:])
+                slot = j if plan.kind == "replace" else None
+                self._qp = appended_products(qp, k, kq_new, Gamma_inv, G, Wc, follow, slot)
         self._dirty = True
         try:
             if not (np.all(np.isfinite(self._coef)) and np.isfinite(self._residual)):

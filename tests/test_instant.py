@@ -20,11 +20,13 @@ from kmp_reference import (
     Eq5Model,
     OpGenerator,
     Params,
+    apply_op,
     check_models,
     compare,
     direct_predict,
     one_blas_thread,
     order_floor,
+    queries,
     run_sequence,
     synthetic_reference,
     worst,
@@ -399,7 +401,82 @@ def test_decoupled_updates_match_the_bordered_matrix() -> None:
     np.testing.assert_array_equal(dele.kq, kq[:, idx])
     np.testing.assert_array_equal(dele.T, new.T[:, rows])
     np.testing.assert_allclose(dele.R, rhs(kq[:, idx]) - dele.T @ Mr, rtol=1e-12, atol=1e-12)
+    # Coupled: any u and w (the formulas hold for any T; R must stay exact), Mu = M u.
+    kt = k * (rng.random(n) < 0.6)
+    u = rng.standard_normal((m0, D))
+    new = appended_products(qp, k, kq[:, n], Gamma_inv, G, W, (kt, u, Mo @ u))
+    np.testing.assert_allclose(new.R, rhs(kq) - new.T @ M, rtol=1e-12, atol=1e-12)
+    w0 = rng.standard_normal(((n + 1) * D, D))
+    w0[j * D : (j + 1) * D] = 0.0
+    WJJ_inv = np.linalg.inv(sigma[0] + np.eye(D))
+    dele = deleted_products(new, kj, j, W, (w0, WJJ_inv, M @ w0))
+    np.testing.assert_allclose(dele.R, rhs(kq[:, idx]) - dele.T @ Mr, rtol=1e-12, atol=1e-12)
+    # A replacement: deletion at slot j keeping the slot, then the new point bordered into it.
+    mid = deleted_products(new, kj, j, W, (w0, WJJ_inv, M @ w0), keep_slot=True)
+    s2 = s.copy()
+    s2[j] = s[j] + 0.05
+    K2 = np.exp(-(np.subtract.outer(s2, s2) ** 2))
+    M2 = M.copy()
+    Jb = slice(j * D, (j + 1) * D)
+    M2[Jb, :] = np.kron(K2[j], np.eye(D))
+    M2[:, Jb] = np.kron(K2[:, j : j + 1], np.eye(D))
+    M2[Jb, Jb] += lam * sigma[0]
+    k2 = K2[j].copy()
+    k2[j] = 0.0
+    u2 = rng.standard_normal(((n + 1) * D, D))
+    u2[Jb] = 0.0
+    kq2 = kq.copy()
+    kq2[:, j] = rng.uniform(0, 1, Q)
+    G2 = M2[Jb, Jb]
+    rep = appended_products(mid, k2, kq2[:, j], np.linalg.inv(G2), G2, W, (k2, u2, M @ u2), j)
+    np.testing.assert_array_equal(rep.kq, kq2)
+    np.testing.assert_allclose(rep.R, rhs(kq2) - rep.T @ M2, rtol=1e-12, atol=1e-12)
     # A deleted point whose terms dominate a row is left to the caller (no cancellation).
     x_big = x.copy()
     x_big[j * D : (j + 1) * D] = 1e12
     assert deleted_residual(b - M @ x_big, np.abs(M) @ np.abs(x_big), x_big, kj, j) is None
+
+
+@pytest.mark.parametrize(("input_dim", "kh"), [(1, None), (1, 20.0), (7, None)])
+def test_followed_query_products_equal_direct_solve_after_every_operation(
+    monkeypatch: pytest.MonkeyPatch, input_dim: int, kh: float | None
+) -> None:
+    """Predictions at the same queries after every operation: the covariance products are then
+    followed through every replacement, append and deletion (block elimination, exact residual)
+    rather than recomputed, 300 operations long. Every prediction equals the direct solve, and
+    most were served by the followed products (no product of Q D columns with the kernel
+    cache)."""
+    from ikmp.kmp import KMPBase
+
+    fresh = {"n": 0}
+    orig = KMPBase._cov_rhs_residual
+
+    def spy(self, kq, T):  # type: ignore[no-untyped-def]
+        if T.shape[0] == kq.shape[0] * self.output_dim and kq.shape[0] > 1:
+            fresh["n"] += 1  # the full residual at all queries (not a refined query's rows)
+        return orig(self, kq, T)
+
+    monkeypatch.setattr(KMPBase, "_cov_rhs_residual", spy)
+    rng, s, mu, sig, ref = _problem(40, input_dim, 3, seed=11 + input_dim)
+    truth = Eq5Model(s, mu, sig)
+    gen = OpGenerator(s, mu, [truth], rng)
+    p = Params(kh=kh or (2.0 if input_dim == 1 else 0.5), lambda_mean=1.0, lambda_cov=0.5)
+    m = ikmp.InstantKMP(ref, **p.kwargs())
+    q = queries(truth.ref_s, [], rng)
+    ids: dict[int, int] = {}
+    worst_ratio = 0.0
+    for i in range(300):
+        op = gen.next()
+        apply_op(m, op, ids)
+        gen.commit(op)
+        sa, ma, ca = truth.active()
+        c = compare(
+            m.predict(q),
+            direct_predict(sa, ma, ca, q, p),
+            order_floor(sa, ma, ca, q, p, rng),
+            p.alpha,
+        )
+        assert c.ok, f"op {i} ({op.kind}): {c}"
+        worst_ratio = max(worst_ratio, c.err_cov / c.bound_cov)
+    print(f"worst covariance error / bound {worst_ratio:.3g}; full residuals {fresh['n']} of 300")
+    assert fresh["n"] < 60, fresh

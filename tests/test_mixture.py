@@ -17,6 +17,7 @@ from kmp_reference import (
     OpGenerator,
     Params,
     active_rows,
+    apply_op,
     compare,
     direct_predict,
     gaussian_product,
@@ -264,3 +265,30 @@ def test_mixture_narrow_kernel_equals_product_of_local_direct_solves(
     assert mix.n_refits <= 3 * M, mix.n_refits  # the builds, and the guard now and then
     for kind in ("replace_ref", "append", "restore", "delete"):
         assert gen.counts.get(kind, 0) >= 5, (kind, gen.counts)
+
+
+def test_mixture_followed_products_after_every_operation() -> None:
+    """Predictions at the same queries after every operation (a drag-and-drop session): the
+    local models follow their covariance products through every update instead of recomputing
+    them, and a held fold (a mixture's all-or-nothing add) keeps them. 150 operations, each
+    prediction against the product of the local direct solves."""
+    n, M = 40, 4
+    rng, s, mu, sig, ref = _problem(n, 1, 3, seed=5)
+    p = Params(kh=8.0, lambda_mean=1.0, lambda_cov=0.5)
+    mix = ikmp.MixtureKMP(ref, n_models=M, **p.kwargs(), max_rank=12)
+    segs = _segments(mix, n, "uniform", M)
+    truths = [Eq5Model(s[g], mu[g], sig[g], half_min_spacing(s)) for g in segs]
+    gen = OpGenerator(s, mu, truths, rng)
+    q = queries(s, [], rng)
+    ids: dict[int, int] = {}
+    followed = 0
+    for i in range(150):
+        op = gen.next()
+        apply_op(mix, op, ids)
+        gen.commit(op)
+        followed += sum(m._valid_products() is not None for m in mix.models)  # type: ignore[attr-defined]
+        c = compare(
+            mix.predict(q), fused_direct(truths, q, p), fused_floor(truths, q, p, rng), p.alpha
+        )
+        assert c.ok, f"op {i} ({op.kind}): {c}"
+    assert followed > 0.8 * 150 * M, followed
