@@ -51,7 +51,7 @@ from ._blas import one_thread
 from ._inverse import NotPositiveDefinite, SymmetricInverse, chol_inv, padded_square
 from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
-from .kmp import KMPBase, QueryProducts, log
+from .kmp import MAX_FOLLOWS, KMPBase, QueryProducts, log
 from .reference import ReferenceTrajectory
 from .viapoints import Plan, ViaPoint, precisions
 
@@ -213,15 +213,10 @@ def appended_products(
         R4[:, :, slot] = Rn
         kq = qp.kq.copy()
         kq[:, slot] = kq_new
-        return QueryProducts(qp.Sq, kq, T4.reshape(Q * D, -1), R4.reshape(Q * D, -1), W, W.version)
-    return QueryProducts(
-        qp.Sq,
-        np.concatenate([qp.kq, kq_new[:, None]], axis=1),
-        np.concatenate([T4, tau[:, :, None, :]], axis=2).reshape(Q * D, -1),
-        np.concatenate([R4, Rn[:, :, None, :]], axis=2).reshape(Q * D, -1),
-        W,
-        W.version,
-    )
+        return _followed(qp, kq, T4, R4, W)
+    kq = np.concatenate([qp.kq, kq_new[:, None]], axis=1)
+    T4 = np.concatenate([T4, tau[:, :, None, :]], axis=2)
+    return _followed(qp, kq, T4, np.concatenate([R4, Rn[:, :, None, :]], axis=2), W)
 
 
 def deleted_products(
@@ -255,18 +250,18 @@ def deleted_products(
         T4 = T4.copy() if coupled is None else T4
         T4[:, :, j] = 0.0
         R4[:, :, j] = 0.0
-        return QueryProducts(
-            qp.Sq, qp.kq, T4.reshape(Q * D, -1), R4.reshape(Q * D, -1), W, W.version
-        )
+        return _followed(qp, qp.kq, T4, R4, W)
     idx = _without(n, j)
-    return QueryProducts(
-        qp.Sq,
-        qp.kq[:, idx],
-        T4[:, :, idx].reshape(Q * D, -1),
-        R4[:, :, idx].reshape(Q * D, -1),
-        W,
-        W.version,
-    )
+    return _followed(qp, qp.kq[:, idx], T4[:, :, idx], R4[:, :, idx], W)
+
+
+def _followed(
+    qp: QueryProducts, kq: FloatArray, T4: FloatArray, R4: FloatArray, W: SymmetricInverse
+) -> QueryProducts:
+    """The products after one more followed update (``T4``, ``R4`` of shape ``(Q, D, n, D)``)."""
+    rows = T4.shape[0] * T4.shape[1]
+    T, R = T4.reshape(rows, -1), R4.reshape(rows, -1)
+    return QueryProducts(qp.Sq, kq, T, R, W, W.version, qp.follows + 1)
 
 
 def kernel_support(k: FloatArray, max_trace: float, lam: float) -> FloatArray:
@@ -337,7 +332,8 @@ class InstantKMP(KMPBase):
         self._rho0: tuple[float, float] = (0.0, 0.0)
         self._columns: dict[int, FloatArray] = {}
         #: (coef, version of W_m, r, |M| |coef|) of the last unrefined mean solve, else None.
-        self._mres: tuple[FloatArray, int, FloatArray, FloatArray] | None = None
+        #: The count is that of updates the residual was carried through (see MAX_FOLLOWS).
+        self._mres: tuple[FloatArray, int, FloatArray, FloatArray, int] | None = None
         self._Bmu: FloatArray
         self._Kbuf: FloatArray
         super().__init__(
@@ -419,7 +415,8 @@ class InstantKMP(KMPBase):
         """Exact ``(mu - M coef, |M| |coef|)`` of the current coefficients, when known."""
         c = self._mres
         if c is not None and c[0] is self._coef and c[1] == self._Wm.version:
-            return c[2], c[3]
+            if c[4] < MAX_FOLLOWS:
+                return c[2], c[3]
         return None
 
     # ------------------------------------------------------------------ guard
@@ -660,7 +657,11 @@ class InstantKMP(KMPBase):
                 x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
         may_stop = known is not None or plan.kind == "append"
         self._coef = self._refine(Wm, self.lambda_mean, mu, x, may_stop, known)
-        self._mres = None if self._stopped is None else (self._coef, Wm.version, *self._stopped)
+        if self._stopped is None:
+            self._mres = None
+        else:  # carried through one more update, or computed afresh from the kernel cache
+            follows = self._mres[4] + 1 if known is not None and self._mres is not None else 0
+            self._mres = (self._coef, Wm.version, *self._stopped, follows)
         self._qp = None
         if qp is not None:
             Wc = self._Wc

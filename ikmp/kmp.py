@@ -157,10 +157,12 @@ def _finite_prediction(a: FloatArray) -> FloatArray:
 class QueryProducts:
     """The covariance solves at some queries: what a prediction at the same queries reuses.
 
-    ``T = W_c (kq (x) I_D)`` (possibly refined) and its exact residual
-    ``R = k*^T - (K + lambda_c Sigma) T``, both ``(Q D, n D)`` (rows ``(q, b)``, columns
-    ``(i, a)``), valid while ``W`` is at ``version``: an update of ``W`` leaves them stale unless
-    the model follows it (a point no other sees, see :mod:`ikmp.instant`).
+    ``T ~ (K + lambda_c Sigma)^-1 (kq (x) I_D)^T`` (``W_c`` times it, possibly refined) and its
+    exact residual ``R = k*^T - (K + lambda_c Sigma) T``, both ``(Q D, n D)`` (rows ``(q, b)``,
+    columns ``(i, a)``), valid while ``W`` is at ``version``: an update of ``W`` leaves them stale
+    unless the model follows it (see :func:`ikmp.instant.appended_products`). ``follows`` counts
+    the updates followed since ``R`` was last computed from the kernel cache: each adds its
+    rounding to ``R``, so after :data:`MAX_FOLLOWS` the products are computed afresh.
     """
 
     Sq: FloatArray
@@ -169,6 +171,12 @@ class QueryProducts:
     R: FloatArray
     W: SymmetricInverse
     version: int
+    follows: int = 0
+
+
+#: Updates an exact residual is carried through (:class:`QueryProducts`, the mean solve's in
+#: :mod:`ikmp.instant`) before it is computed afresh: the rounding each adds stays below ~6 eps.
+MAX_FOLLOWS = 32
 
 
 class KMPBase(OnReference):
@@ -604,7 +612,9 @@ class KMPBase(OnReference):
     def _valid_products(self) -> QueryProducts | None:
         """The kept query products if they hold for the current covariance inverse."""
         qp = self._qp
-        if qp is not None and qp.W is self._Wc and qp.version == self._Wc.version:
+        if qp is None or qp.follows >= MAX_FOLLOWS:
+            return None
+        if qp.W is self._Wc and qp.version == self._Wc.version:
             return qp
         return None
 

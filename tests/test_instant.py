@@ -480,3 +480,7 @@ def test_followed_query_products_equal_direct_solve_after_every_operation(
         worst_ratio = max(worst_ratio, c.err_cov / c.bound_cov)
     print(f"worst covariance error / bound {worst_ratio:.3g}; full residuals {fresh['n']} of 300")
     assert fresh["n"] < 60, fresh
+    # ... and recomputed at least every MAX_FOLLOWS updates (rounding carried through no more).
+    from ikmp.kmp import MAX_FOLLOWS
+
+    assert fresh["n"] >= 300 // (MAX_FOLLOWS + 1), fresh
