@@ -465,8 +465,10 @@ def test_followed_query_products_equal_direct_solve_after_every_operation(
     q = queries(truth.ref_s, [], rng)
     ids: dict[int, int] = {}
     worst_ratio = 0.0
+    changes = 0  # operations that change the inverse (a move does not)
     for i in range(300):
         op = gen.next()
+        changes += op.kind != "move"
         apply_op(m, op, ids)
         gen.commit(op)
         sa, ma, ca = truth.active()
@@ -483,4 +485,4 @@ def test_followed_query_products_equal_direct_solve_after_every_operation(
     # ... and recomputed at least every MAX_FOLLOWS updates (rounding carried through no more).
     from ikmp.kmp import MAX_FOLLOWS
 
-    assert fresh["n"] >= 300 // (MAX_FOLLOWS + 1), fresh
+    assert fresh["n"] >= changes // (MAX_FOLLOWS + 1), (fresh, changes)
