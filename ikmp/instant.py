@@ -21,10 +21,12 @@ solution, for a point the others barely see), more for an ill-conditioned set (s
 point too small to matter are dropped (:func:`kernel_support`, a residual of at most ~1e-13
 added): an update reads only the rows of the inverse for the points the new one sees. A point
 that none sees (a far local model of a mixture) is appended and deleted in O(N D): the inverse
-gains or loses a diagonal block, and the exact residual of the mean solve and the last queries'
-covariance products (:class:`~ikmp.kmp.QueryProducts`) are updated from the exact kernel
-values (:func:`appended_residual`, :func:`appended_products` and their deletions) instead of
-being recomputed with the kernel cache.
+gains or loses a diagonal block and the mean solve's exact residual is updated from the exact
+kernel values (:func:`appended_residual`, :func:`deleted_residual`) instead of being recomputed
+with the kernel cache. The last queries' covariance products (:class:`~ikmp.kmp.QueryProducts`)
+are carried through every update by block elimination (:func:`appended_products`,
+:func:`deleted_products`), so a prediction at the same queries (a plot, a drag) needs no
+product of the kernel cache with all its columns.
 
 Drift guard. Every ``check_every`` operations the model measures the relative residual
 ``||(K + lambda Sigma) W v - v|| / ||v||`` of each inverse ``W`` on a random probe ``v``, and every
