@@ -97,9 +97,6 @@ class SymmetricInverse:
         #: While True, :meth:`add` does not fold (a change that may be undone, see
         #: ``KMPBase._snapshot``): ``B`` is then only written outside its ``(m, m)`` block.
         self.hold = False
-        # Products B (kq (x) I_D) at some queries, kept up to date by append and delete and
-        # dropped by a fold: (queries, kq, TB) with TB of shape (Q, D, m); see KMPBase.
-        self.tb: tuple[FloatArray, FloatArray, FloatArray] | None = None
         #: Changes with every change of ``W`` (unique across instances): caches of products
         #: with ``W`` kept elsewhere record the version they hold for.
         self.version = next(_versions)
@@ -107,7 +104,6 @@ class SymmetricInverse:
     def touch(self) -> None:
         """Record a change of ``W`` made from outside (a rollback, see ``KMPBase._restore``)."""
         self.version = next(_versions)
-        self.tb = None
 
     @property
     def B(self) -> FloatArray:
@@ -146,12 +142,9 @@ class SymmetricInverse:
             out += ((R @ self.U) @ self.S) @ self.U.T
         return out
 
-    def dot_kron(self, kq: FloatArray, D: int, TB: FloatArray | None = None) -> FloatArray:
-        """``W (kq[q] (x) I_D)`` for every row of kq, as an array ``(Q, D, m)``.
-
-        ``TB`` may give the dense part ``B (kq (x) I_D)`` (:meth:`dot_kron_B`), known already.
-        """
-        out = self.dot_kron_B(kq, D) if TB is None else TB.copy()
+    def dot_kron(self, kq: FloatArray, D: int) -> FloatArray:
+        """``W (kq[q] (x) I_D)`` for every row of kq, as an array ``(Q, D, m)``."""
+        out = self.dot_kron_B(kq, D)
         if self.rank:
             Q, r = kq.shape[0], self.rank
             n = self._m // D
@@ -219,7 +212,6 @@ class SymmetricInverse:
         with process_threads():  # O(m^2 r), compute-bound
             for i in range(0, self._m, block):
                 B[i : i + block] += V[i : i + block] @ self.U.T
-        self.tb = None
         self.U = np.empty((self._m, 0))
         self.S = np.empty((0, 0))
 
@@ -241,20 +233,7 @@ class SymmetricInverse:
         self._buf[m:m2, :m] = -uG.T
         self._buf[m:m2, m:m2] = Gamma_inv
         self._m = m2
-        coupled = bool(np.any(u))
-        if self.tb is not None:  # the cache's kernel value of the new point is 0: new columns
-            Sq, kq, TB = self.tb
-            Q = kq.shape[0]
-            if coupled:
-                new = (kq @ (-uG).reshape(kq.shape[1], D * D)).reshape(Q, D, D)
-            else:
-                new = np.zeros((Q, D, D))
-            self.tb = (
-                Sq,
-                np.concatenate([kq, np.zeros((Q, 1))], axis=1),
-                np.concatenate([TB, new], axis=2),
-            )
-        if not coupled:
+        if not np.any(u):
             self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
             return False
         # The deferred term u G u^T of the old rows: U and S gain D columns (one copy of U).
@@ -289,10 +268,6 @@ class SymmetricInverse:
         BJ = self.B_columns(j, D).copy()
         m = self._m
         last = m // D - 1
-        tb = self.tb
-        if tb is not None:  # drop point j's terms: B's values only move (swap, shrink)
-            TB = tb[2]
-            TB -= tb[1][:, j, None, None] * BJ.T[None]
         # Rows J of W' are dropped below: only the kept rows of w enter the deferred term (none
         # for a point that nothing else sees, which then costs O(m D)).
         wk = w.copy()
@@ -310,12 +285,6 @@ class SymmetricInverse:
             tmp = self.U[J].copy()
             self.U[J] = self.U[L]
             self.U[L] = tmp
-        if self.tb is not None:  # (None when add folded)
-            Sq, kq, TB = self.tb
-            if j != last:
-                kq[:, j] = kq[:, last]
-                TB[:, :, J] = TB[:, :, L]
-            self.tb = (Sq, kq[:, :last].copy(), TB[:, :, : m - D].copy())
         self._m = m - D
         self.U = np.ascontiguousarray(self.U[: m - D])
         return BJ, folded

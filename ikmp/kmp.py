@@ -598,15 +598,15 @@ class KMPBase(OnReference):
         """``T = W_c (kq (x) I)`` and its exact residual ``R`` at queries ``Sq``.
 
         The last call's, when the covariance inverse has not changed since or its changes were
-        followed (:meth:`_valid_products`); else ``B_c``'s part from :meth:`_cached_TB` and the
-        residual from the kernel cache.
+        followed (:meth:`_valid_products`); else a product with ``W_c`` (over the rows the
+        queries see) and the residual from the kernel cache.
         """
         qp = self._valid_products()
         if qp is not None and qp.kq.shape == kq.shape and np.array_equal(qp.kq, kq):
             if np.array_equal(qp.Sq, Sq):
                 return qp
         W, D = self._Wc, self.output_dim
-        T = W.dot_kron(kq, D, self._cached_TB(Sq, kq)).reshape(kq.shape[0] * D, -1)
+        T = W.dot_kron(kq, D).reshape(kq.shape[0] * D, -1)
         return QueryProducts(Sq.copy(), kq, T, self._cov_rhs_residual(kq, T), W, W.version)
 
     def _valid_products(self) -> QueryProducts | None:
@@ -617,31 +617,6 @@ class KMPBase(OnReference):
         if qp.W is self._Wc and qp.version == self._Wc.version:
             return qp
         return None
-
-    def _cached_TB(self, Sq: FloatArray, kq: FloatArray) -> FloatArray:
-        """``B_c (kq (x) I)`` of the covariance inverse for queries ``Sq``, from the last call's.
-
-        The dense part ``B_c`` changes only when the deferred correction is folded into it or the
-        model is refit; a replacement changes one column of ``kq`` (a correction of O(Q D^2 N)),
-        and appends and deletions are followed by the inverse itself (``SymmetricInverse.tb``).
-        So repeated predictions at the same queries (a plot, a drag, a benchmark) skip the pass
-        over ``B_c``.
-        """
-        W, D = self._Wc, self.output_dim
-        n = kq.shape[1]
-        c = W.tb
-        if c is not None and c[1].shape == kq.shape and np.array_equal(c[0], Sq):
-            _, kq0, TB = c
-            changed = np.flatnonzero(np.any(kq != kq0, axis=0))
-            if changed.size <= max(1, n // 8):
-                B = W.B
-                for i in changed:
-                    TB += (kq[:, i] - kq0[:, i])[:, None, None] * B[i * D : (i + 1) * D][None]
-                W.tb = (c[0], kq.copy(), TB)
-                return TB
-        TB = W.dot_kron_B(kq, D)
-        W.tb = (Sq.copy(), kq.copy(), TB)
-        return TB
 
     def _quadratic_form(self, kq: FloatArray, T: FloatArray, R: FloatArray) -> FloatArray:
         """``k* (K + lambda_c Sigma)^-1 k*^T`` per query, ``k* = kq[q] (x) I_D``, refined.
