@@ -175,7 +175,8 @@ class QueryProducts:
 
 
 #: Updates an exact residual is carried through (:class:`QueryProducts`, the mean solve's in
-#: :mod:`ikmp.instant`) before it is computed afresh: the rounding each adds stays below ~6 eps.
+#: :mod:`ikmp.instant`) before it is computed afresh: each adds a rounding error of a few eps
+#: (relative to the terms), so the carried residual stays at the rounding level.
 MAX_FOLLOWS = 32
 
 
@@ -388,7 +389,6 @@ class KMPBase(OnReference):
             W.hold = False
         folded = False
         for W in {id(self._Wm): self._Wm, id(self._Wc): self._Wc}.values():
-            W.hold = False
             if W.rank > W.max_rank:
                 W.flush()
                 folded = folded or W is self._Wm
@@ -602,9 +602,9 @@ class KMPBase(OnReference):
         queries see) and the residual from the kernel cache.
         """
         qp = self._valid_products()
-        if qp is not None and qp.kq.shape == kq.shape and np.array_equal(qp.kq, kq):
-            if np.array_equal(qp.Sq, Sq):
-                return qp
+        same = qp is not None and qp.Sq.shape == Sq.shape and np.array_equal(qp.Sq, Sq)
+        if qp is not None and same and np.array_equal(qp.kq, kq):
+            return qp
         W, D = self._Wc, self.output_dim
         T = W.dot_kron(kq, D).reshape(kq.shape[0] * D, -1)
         return QueryProducts(Sq.copy(), kq, T, self._cov_rhs_residual(kq, T), W, W.version)
