@@ -203,16 +203,30 @@ class SymmetricInverse:
         return False
 
     def flush(self, block: int = 512) -> None:
-        """Fold the deferred correction into ``B`` (one gemm pass, in row blocks)."""
+        """Fold the deferred correction into ``B`` (one gemm pass, in row blocks, in place).
+
+        Rows ``i:i+b`` of the buffer are C-contiguous over its whole width ``c``, so their
+        transpose is a Fortran array BLAS updates in place (``C += U V^T``, no temporary); ``U``
+        is padded with zeros to ``c`` rows, so the columns past ``m`` gain exact zeros (at most
+        ``slack / m`` more flops than the ``(m, m)`` block alone; measured 1.3 vs 1.7 ms at
+        m = 750 and 20 vs 24 ms at m = 3000 against a product and an addition, 2 threads).
+        """
         if not self.rank:
             return
         self.version = next(_versions)
+        m, c = self._m, self._buf.shape[0]
         V = self.U @ self.S
-        B = self.B
+        Up = np.zeros((c, self.rank))
+        Up[:m] = self.U
         with process_threads():  # O(m^2 r), compute-bound
-            for i in range(0, self._m, block):
-                B[i : i + block] += V[i : i + block] @ self.U.T
-        self.U = np.empty((self._m, 0))
+            for i in range(0, m, block):
+                rows = self._buf[i : min(i + block, m)]
+                out = blas.dgemm(
+                    1.0, Up, V[i : i + block], beta=1.0, c=rows.T, trans_b=1, overwrite_c=1
+                )
+                if not np.shares_memory(out, rows):  # a BLAS wrapper that copied
+                    rows[...] = out.T
+        self.U = np.empty((m, 0))
         self.S = np.empty((0, 0))
 
     def append(self, u: FloatArray, Gamma_inv: FloatArray) -> bool:

@@ -199,7 +199,7 @@ def appended_products(
     T, R = qp.T, qp.R
     if coupled is not None:
         kt, u, Mu = coupled
-        rhs = rhs - np.einsum("i,qbia->qba", kt, T4)
+        rhs = rhs - kt @ T4  # [q, b, a] = sum_i kt_i T4[q, b, i, a]
     tau = rhs @ Gamma_inv.T  # [q, b, a] = (k*_new^T - T E~) Gamma^-T
     if coupled is not None:
         tf = tau.reshape(Q * D, D)
@@ -207,7 +207,7 @@ def appended_products(
         R = R + tf @ Mu.T
         T4 = T.reshape(Q, D, n, D)
     R4 = R.reshape(Q, D, n, D) - k[None, None, :, None] * tau[:, :, None, :]
-    Rn = kq_new[:, None, None] * np.eye(D) - np.einsum("i,qbia->qba", k, T4) - tau @ G.T
+    Rn = kq_new[:, None, None] * np.eye(D) - k @ T4 - tau @ G.T
     if slot is not None:
         if coupled is None:  # T4 is still a view of the kept products
             T4 = T4.copy()
