@@ -41,7 +41,7 @@ def chol_inv(M: FloatArray, what: str) -> FloatArray:
     linalg wrapper: these are D x D and called several times an update); raises
     :class:`NotPositiveDefinite`."""
     M = 0.5 * (M + M.T)
-    if not math.isfinite(float(np.abs(M).sum())):  # one reduction: NaN or inf somewhere
+    if not math.isfinite(M.sum()):  # one reduction: NaN or inf somewhere
         raise NotPositiveDefinite(f"{what} is not positive definite (not finite)")
     c, info = lapack.dpotrf(M, lower=1)
     if info != 0:
@@ -162,7 +162,7 @@ class SymmetricInverse:
         """
         B = self.B
         Q, n = kq.shape
-        nz = np.flatnonzero(np.any(kq != 0.0, axis=0))
+        nz = np.flatnonzero(kq[0] if Q == 1 else np.any(kq != 0.0, axis=0))
         if nz.size == n:
             runs = [(0, n)]
         elif nz.size and 4 * (nz[-1] + 1 - nz[0]) <= 5 * nz.size:
@@ -247,7 +247,7 @@ class SymmetricInverse:
         self._buf[m:m2, :m] = -uG.T
         self._buf[m:m2, m:m2] = Gamma_inv
         self._m = m2
-        if not np.any(u):
+        if not u.any():
             self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
             return False
         # The deferred term u G u^T of the old rows: U and S gain D columns (one copy of U).
@@ -286,7 +286,7 @@ class SymmetricInverse:
         # for a point that nothing else sees, which then costs O(m D)).
         wk = w.copy()
         wk[J] = 0.0
-        folded = self.add(wk, -WJJ_inv) if np.any(wk) else False
+        folded = self.add(wk, -WJJ_inv) if wk.any() else False
         if j != last:
             L = slice(last * D, m)
             B = self.B

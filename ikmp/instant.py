@@ -42,6 +42,7 @@ also falls back to a refit; both events are logged on the ``ikmp`` logger and co
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
@@ -60,7 +61,8 @@ from .viapoints import Plan, ViaPoint, precisions
 
 def _kron_T(k: FloatArray, X: FloatArray, D: int) -> FloatArray:
     """``(k (x) I_D)^T X`` for X of shape ``(n D, c)``: ``(D, c)``."""
-    return np.einsum("i,ibc->bc", k, X.reshape(k.shape[0], D, -1))
+    n = k.shape[0]
+    return (k @ X.reshape(n, -1)).reshape(D, -1)
 
 
 def replace_factors(
@@ -113,7 +115,7 @@ def append_factors(
 
 def _decoupled(w: FloatArray, J: slice) -> bool:
     """Whether block column ``w = W[:, J]`` of an inverse is zero off block ``J``."""
-    return not (np.any(w[: J.start]) or np.any(w[J.stop :]))
+    return not (w[: J.start].any() or w[J.stop :].any())
 
 
 def appended_residual(
@@ -682,7 +684,7 @@ class InstantKMP(KMPBase):
                 self._qp = appended_products(qp, k, kq_new, Gamma_inv, G, Wc, follow, slot)
         self._dirty = True
         try:
-            if not (np.all(np.isfinite(self._coef)) and np.isfinite(self._residual)):
+            if not (np.isfinite(self._coef).all() and math.isfinite(self._residual)):
                 log.warning("iKMP incremental update is not finite (overflow); refitting")
                 self._refit()
             elif not self._check(self._residual, 0, "the updated mean solve"):

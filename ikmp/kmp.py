@@ -105,8 +105,8 @@ def spd_inverse(M: FloatArray) -> FloatArray:
 
 def _relative(r: FloatArray, b: FloatArray) -> float:
     """``max|r| / max|b|`` (0 when both vanish)."""
-    scale = float(np.max(np.abs(b))) if b.size else 0.0
-    err = float(np.max(np.abs(r))) if r.size else 0.0
+    scale = float(np.abs(b).max()) if b.size else 0.0
+    err = float(np.abs(r).max()) if r.size else 0.0
     return err / scale if scale > 0 else (0.0 if err == 0 else np.inf)
 
 
@@ -133,7 +133,7 @@ def _backward_error(r: FloatArray, Mx_abs: FloatArray, b: FloatArray) -> float:
     den = Mx_abs + np.abs(b)
     with np.errstate(divide="ignore", invalid="ignore"):
         w = np.where(den > 0, np.abs(r) / den, np.where(r == 0, 0.0, np.inf))
-    return float(np.max(w)) if w.size else 0.0
+    return float(w.max()) if w.size else 0.0
 
 
 def _ndim(x: Any) -> int:
