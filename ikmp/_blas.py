@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ContextDecorator, contextmanager
 from typing import Any
 
 _lock = threading.Lock()
@@ -50,20 +50,22 @@ def _blas_libs() -> list[Any]:
     return _libs
 
 
-@contextmanager
-def one_thread() -> Iterator[None]:
-    """Run the block with the update thread count (nested and concurrent uses share one switch)."""
-    global _depth, _saved
-    with _lock:
-        if _depth == 0 and _threads is not None:
-            _saved = [(lib, int(lib.num_threads)) for lib in _blas_libs()]
-            for lib, n in _saved:
-                if n != _threads:
-                    lib.set_num_threads(_threads)
-        _depth += 1
-    try:
-        yield
-    finally:
+class _OneThread(ContextDecorator):
+    """The switch of :func:`one_thread`: a plain context manager (no generator per use, so a
+    nested use, e.g. a mixture's local models, costs a lock and a counter)."""
+
+    def __enter__(self) -> None:
+        global _depth, _saved
+        with _lock:
+            if _depth == 0 and _threads is not None:
+                _saved = [(lib, int(lib.num_threads)) for lib in _blas_libs()]
+                for lib, n in _saved:
+                    if n != _threads:
+                        lib.set_num_threads(_threads)
+            _depth += 1
+
+    def __exit__(self, *exc: object) -> None:
+        global _depth, _saved
         with _lock:
             _depth -= 1
             if _depth == 0 and _saved is not None:
@@ -71,6 +73,15 @@ def one_thread() -> Iterator[None]:
                     if n != _threads:
                         lib.set_num_threads(n)
                 _saved = None
+
+
+_ONE_THREAD = _OneThread()
+
+
+def one_thread() -> _OneThread:
+    """Run the block (or decorated function) with the update thread count; nested and
+    concurrent uses share one switch."""
+    return _ONE_THREAD
 
 
 @contextmanager
