@@ -442,12 +442,15 @@ class TabApp:
         if s is None:
             return
         st = {**self.stats, **(extra or {})}
+        upd = s.timing.update_ms
         parts = [
-            f"**{s.method}** · update **{s.timing.update_ms:.2f} ms** · "
+            f"**{s.method}** · adaptation **{'-' if upd is None else f'{upd:.2f} ms'}** · "
             f"prediction **{s.timing.predict_ms:.2f} ms**"
         ]
+        line = f"built in {s.timing.build_ms:.0f} ms"
         if "ik_ms" in st:
-            parts.append(f"IK {st['ik_ms']:.1f} ms · scene {st.get('scene_ms', 0.0):.1f} ms")
+            line += f" · IK {st['ik_ms']:.1f} ms · scene {st.get('scene_ms', 0.0):.1f} ms"
+        parts.append(line)
         if not self.ik_ok:
             parts.append("⚠ some poses out of reach")
         if s.task.name == "obstacle" and "hits" in st:

@@ -187,9 +187,21 @@ class Prediction:
     std: FloatArray  # (Q, Dout)
 
 
+#: Actions that rebuild the models (the task's demos -> reference -> model fit); every other
+#: action adapts the models in place (desired points added, moved, removed; the left arm's input).
+BUILDS = ("task", "method", "params")
+
+
 @dataclass
 class Timing:
-    update_ms: float = 0.0
+    """Wall-clock times of the last actions, in ms (what the readout shows)."""
+
+    #: The last adaptation: an add, move, remove, ... of desired points (for a task, its last
+    #: opening point). None after a rebuild that made none (a method or hyperparameter change).
+    update_ms: float | None = None
+    #: The last rebuild (:data:`BUILDS`): for a task, fitting the reference to the demos too.
+    build_ms: float = 0.0
+    #: The last prediction of every track at its query inputs.
     predict_ms: float = 0.0
 
 
@@ -249,6 +261,7 @@ class Session:
         self.pred: dict[str, Prediction] = {}
         self.perturbation = np.zeros(3)
         self.timing = Timing()
+        self._opening_ms: float | None = None  # the last opening adaptation of a task action
         if method != DEFAULT_METHOD:
             self._check_method(method)
             self.method = method
@@ -340,7 +353,11 @@ class Session:
             for a in recorded:
                 self.log.append({"t": round(self.now() if t is None else float(t), 4), **a})
         self.refresh(full=change.kind != "move")
-        self.timing.update_ms = upd
+        if kind in BUILDS:
+            self.timing.build_ms = upd
+            self.timing.update_ms = self._opening_ms if kind == "task" else None
+        else:
+            self.timing.update_ms = upd
         return change
 
     def _do_task(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
@@ -366,6 +383,7 @@ class Session:
         self.task, self.params, self.method = task, params, method
         self.via, self.next_vid, self.perturbation = {}, 0, np.zeros(3)
         self.pred = {}
+        self._opening_ms = None
         rec: dict[str, Any] = {"type": "task", "task": name}
         if name == "writing":
             rec["letter"] = task.label
@@ -378,7 +396,9 @@ class Session:
                 # cache products with their last queries, so the same calls give the same bits.
                 self.refresh()
                 for sub in task.opening():
+                    t_sub = time.perf_counter()
                     _, r = getattr(self, f"_do_{sub['type']}")(sub)
+                    self._opening_ms = 1e3 * (time.perf_counter() - t_sub)
                     recorded += r
                     self.refresh()
             except Exception:

@@ -136,6 +136,24 @@ def test_uploaded_demos_become_the_writing_task(writing: Session) -> None:
     assert compare_final(doc, replay_actions(doc)) == 0.0
 
 
+def test_timing_tells_adaptations_from_rebuilds() -> None:
+    s = Session("writing", method="iKMP")
+    built, opening = s.timing.build_ms, s.timing.update_ms
+    # The task's build fits the reference to the demos; its last opening point is an adaptation.
+    assert opening is not None and 0 < opening < built
+    v = s.via[0]
+    s.apply({"type": "move", "vid": 0, "y": (v.y + 0.01).tolist()})
+    assert s.timing.update_ms is not None and s.timing.update_ms != opening
+    assert s.timing.build_ms == built
+    s.apply({"type": "method", "method": "MiKMP"})  # a rebuild makes no single adaptation
+    assert s.timing.update_ms is None and s.timing.build_ms != built
+    s.apply({"type": "add", "track": "main", "s": [0.5], "y": [0.0, 0.0]})
+    assert s.timing.update_ms is not None
+    with pytest.raises(ValueError):
+        s.apply({"type": "method", "method": "nope"})
+    assert s.timing.update_ms is not None  # a refused action leaves the figures
+
+
 def test_method_and_params_refit_keeps_the_points() -> None:
     s = Session("writing")
     ys = {k: v.y.copy() for k, v in s.via.items()}

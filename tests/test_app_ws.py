@@ -80,6 +80,10 @@ def test_a_drag_changes_adapted(connect: Any) -> None:
     assert_allclose(s.task.world("main", s.pred["main"].mean[i0v : i0v + 1])[0], p, atol=2e-3)
     assert [a["type"] for a in s.log[-2:]] == ["move", "move"]
     assert app.errors == []
+    # the readout shows the drag's adaptation time, apart from the task's build time
+    text = app.readout.content
+    assert f"adaptation **{s.timing.update_ms:.2f} ms**" in text, text
+    assert f"built in {s.timing.build_ms:.0f} ms" in text, text
 
 
 def test_drags_never_queue_the_newest_wins(connect: Any) -> None:
