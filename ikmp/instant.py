@@ -172,6 +172,14 @@ def deleted_residual(
     return C[idx].reshape(-1), (r_new, a_new)
 
 
+def _kron_col(k: FloatArray, D: int) -> FloatArray:
+    """``k (x) I_D`` as a dense ``(n D, D)`` array (a border of ``M``)."""
+    E = np.zeros((k.shape[0], D, D))
+    for a in range(D):
+        E[:, a, a] = k
+    return E.reshape(-1, D)
+
+
 def appended_products(
     qp: QueryProducts,
     k: FloatArray,
@@ -188,7 +196,10 @@ def appended_products(
     the truncated coupling the inverse used), the new point's rows are
     ``tau^T = (k*_new^T - T E~) Gamma^-T`` and the others ``T - tau^T u^T``, as ``W_new k*^T``
     would give; the exact residual follows from ``M``'s new border ``k (x) I_D`` (exact kernel
-    values) and diagonal block ``G``, and from ``M u`` (see :class:`~ikmp.kmp.QueryProducts`).
+    values) and diagonal block ``G``, and from ``M u`` (see :class:`~ikmp.kmp.QueryProducts`):
+    ``R - tau^T (k (x) I)^T + tau^T (M u)^T`` for the old columns. Every term over all of ``T``
+    is one matrix product (BLAS), so the cost stays that of reading ``T`` and ``R`` however
+    many queries (a plot's hundreds).
 
     ``coupled``: ``(k~, u, M u)``, or None for a point the inverse couples to no other
     (``u = 0``). ``slot``: the slot the point takes after a deletion there
@@ -198,29 +209,34 @@ def appended_products(
     D = G.shape[0]
     T4 = qp.T.reshape(Q, D, n, D)
     rhs = kq_new[:, None, None] * np.eye(D)  # [q, b, a]: k*_new^T in the rows' layout
-    T, R = qp.T, qp.R
     if coupled is not None:
         kt, u, Mu = coupled
         rhs = rhs - kt @ T4  # [q, b, a] = sum_i kt_i T4[q, b, i, a]
     tau = rhs @ Gamma_inv.T  # [q, b, a] = (k*_new^T - T E~) Gamma^-T
+    tf = tau.reshape(Q * D, D)
+    E = _kron_col(k, D)
+    m = n * D
+    cols = m if slot is not None else m + D
+    T = np.empty((Q * D, cols))
+    R = np.empty((Q * D, cols))
     if coupled is not None:
-        tf = tau.reshape(Q * D, D)
-        T = T - tf @ u.T
-        R = R + tf @ Mu.T
-        T4 = T.reshape(Q, D, n, D)
-    R4 = R.reshape(Q, D, n, D) - k[None, None, :, None] * tau[:, :, None, :]
-    Rn = kq_new[:, None, None] * np.eye(D) - k @ T4 - tau @ G.T
+        np.subtract(qp.T, tf @ u.T, out=T[:, :m])
+        np.add(qp.R, tf @ (Mu - E).T, out=R[:, :m])
+    else:
+        T[:, :m] = qp.T
+        np.subtract(qp.R, tf @ E.T, out=R[:, :m])
+    # The new point's columns: k*_new^T - sum_i k_i T_i - tau G^T (T_i: the old columns after
+    # the elimination; at `slot` itself k is 0, so the slot's old zeros do not enter).
+    Rn = kq_new[:, None, None] * np.eye(D) - k @ T[:, :m].reshape(Q, D, n, D) - tau @ G.T
+    c = slice(slot * D, (slot + 1) * D) if slot is not None else slice(m, m + D)
+    T[:, c] = tf
+    R[:, c] = Rn.reshape(Q * D, D)
     if slot is not None:
-        if coupled is None:  # T4 is still a view of the kept products
-            T4 = T4.copy()
-        T4[:, :, slot] = tau
-        R4[:, :, slot] = Rn
         kq = qp.kq.copy()
         kq[:, slot] = kq_new
-        return _followed(qp, kq, T4, R4, W)
-    kq = np.concatenate([qp.kq, kq_new[:, None]], axis=1)
-    T4 = np.concatenate([T4, tau[:, :, None, :]], axis=2)
-    return _followed(qp, kq, T4, np.concatenate([R4, Rn[:, :, None, :]], axis=2), W)
+    else:
+        kq = np.concatenate([qp.kq, kq_new[:, None]], axis=1)
+    return _followed(qp, kq, T, R, W)
 
 
 def deleted_products(
@@ -236,35 +252,46 @@ def deleted_products(
     Block elimination on the kept ``T``: ``T_r - T_J W_JJ^-T w_r^T`` for the kept rows ``r``
     (``w = W[:, J]``), as the downdated inverse would give; the exact residual gains the deleted
     point's coupling ``k (x) I_D`` (``k[j] = 0``) times ``T_J`` and ``M_rr w_r`` times the
-    correction. ``coupled``: ``(w, W_JJ^-1, M w)`` with ``w`` zero in block ``J``, or None for a
-    point the inverse couples to no other. The last slot moves into ``j``, unless ``keep_slot``
-    (a replacement: slot ``j`` is left zero for :func:`appended_products`).
+    correction (one matrix product for both). ``coupled``: ``(w, W_JJ^-1, M w)`` with ``w`` zero
+    in block ``J``, or None for a point the inverse couples to no other. The last slot moves
+    into ``j``, unless ``keep_slot`` (a replacement: slot ``j`` is left zero for
+    :func:`appended_products`).
     """
     Q, n = qp.kq.shape
     D = qp.T.shape[0] // Q
-    T4 = qp.T.reshape(Q, D, n, D)
-    TJ = T4[:, :, j, :]
-    R4 = qp.R.reshape(Q, D, n, D) + k[None, None, :, None] * TJ[:, :, None, :]
+    J = slice(j * D, (j + 1) * D)
+    TJ = qp.T[:, J]  # (Q D, D)
+    E = _kron_col(k, D)
     if coupled is not None:
         w, WJJ_inv, Mw = coupled
-        Z = (TJ @ WJJ_inv.T).reshape(Q * D, D)  # T_J W_JJ^-T
-        T4 = (qp.T - Z @ w.T).reshape(Q, D, n, D)
-        R4 = (R4.reshape(Q * D, -1) + Z @ Mw.T).reshape(Q, D, n, D)
+        Z = TJ @ WJJ_inv.T  # T_J W_JJ^-T
+        T = qp.T - Z @ w.T
+        R = qp.R + np.concatenate([TJ, Z], axis=1) @ np.concatenate([E, Mw], axis=1).T
+    else:
+        T = qp.T
+        R = qp.R + TJ @ E.T
     if keep_slot:
-        T4 = T4.copy() if coupled is None else T4
-        T4[:, :, j] = 0.0
-        R4[:, :, j] = 0.0
-        return _followed(qp, qp.kq, T4, R4, W)
-    idx = _without(n, j)
-    return _followed(qp, qp.kq[:, idx], T4[:, :, idx], R4[:, :, idx], W)
+        T = T.copy() if coupled is None else T
+        T[:, J] = 0.0
+        R[:, J] = 0.0
+        return _followed(qp, qp.kq, T, R, W)
+    last = n - 1
+    m = last * D
+    Tn = T[:, :m].copy()
+    Rn = R[:, :m].copy()
+    kq = qp.kq[:, :last].copy()
+    if j != last:  # the last slot moves into j (eq. 9's permutation)
+        L = slice(m, m + D)
+        Tn[:, J] = T[:, L]
+        Rn[:, J] = R[:, L]
+        kq[:, j] = qp.kq[:, last]
+    return _followed(qp, kq, Tn, Rn, W)
 
 
 def _followed(
-    qp: QueryProducts, kq: FloatArray, T4: FloatArray, R4: FloatArray, W: SymmetricInverse
+    qp: QueryProducts, kq: FloatArray, T: FloatArray, R: FloatArray, W: SymmetricInverse
 ) -> QueryProducts:
-    """The products after one more followed update (``T4``, ``R4`` of shape ``(Q, D, n, D)``)."""
-    rows = T4.shape[0] * T4.shape[1]
-    T, R = T4.reshape(rows, -1), R4.reshape(rows, -1)
+    """The products after one more followed update (``T``, ``R`` of shape ``(Q D, n D)``)."""
     return QueryProducts(qp.Sq, kq, T, R, W, W.version, qp.follows + 1)
 
 
