@@ -112,9 +112,6 @@ class TrackModel:
     def remove(self, mid: int) -> None:
         self.model.remove_via_point(mid)
 
-    # The prediction of a mixture (eq. 17) needs the local covariances, which do not depend on
-    # the desired means: a drag (a mean change at a fixed input) reuses the fusion weights
-    # W_m = Sigma* Sigma_m^-1 of the last full prediction at the same queries, exactly.
     def _base(self) -> Any:
         return self.model.model if self.track.is_pose else self.model
 
@@ -129,19 +126,12 @@ class TrackModel:
         return mean
 
     def predict(self, S: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Mean (Q, Dout) and standard deviation per output (Q, Dout) (0 for quaternions)."""
-        base, Sc = self._base(), self._canonical(S)
-        if isinstance(base, ikmp.MixtureKMP):
-            preds = base._map(lambda m: m.predict(Sc), base.models)
-            P = np.linalg.inv(np.stack([p[1] for p in preds]))
-            P = 0.5 * (P + np.swapaxes(P, -1, -2))
-            cov = np.linalg.inv(P.sum(axis=0))
-            cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-            W = np.einsum("qij,mqjk->mqik", cov, P)
-            self._fusion = (Sc.copy(), W)
-            mean = np.einsum("mqij,mqj->qi", W, np.stack([p[0] for p in preds]))
-        else:
-            mean, cov = base.predict(Sc)
+        """Mean (Q, Dout) and standard deviation per output (Q, Dout) (0 for quaternions).
+
+        A pose track is predicted in its chart's tangent space (the model's outputs) and mapped
+        to poses; its standard deviations are those of the position.
+        """
+        mean, cov = self._base().predict(self._canonical(S))
         d = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
         mean = self._out(mean)
         std = np.zeros_like(mean)
@@ -151,15 +141,9 @@ class TrackModel:
         return mean, std
 
     def predict_mean(self, S: FloatArray) -> FloatArray:
-        """Mean (Q, Dout); for a mixture, with the cached fusion weights when the queries are
-        those of the last :meth:`predict`."""
+        """Mean (Q, Dout). A mixture reuses the fusion weights of eq. (17) of its last full
+        prediction at the same queries (they do not depend on the desired means)."""
         base, Sc = self._base(), self._canonical(S)
-        if isinstance(base, ikmp.MixtureKMP):
-            f = getattr(self, "_fusion", None)
-            if f is None or f[0].shape != Sc.shape or not np.array_equal(f[0], Sc):
-                return self.predict(S)[0]
-            means = base._map(lambda m: m.predict_mean(Sc), base.models)
-            return self._out(np.einsum("mqij,mqj->qi", f[1], np.stack(means)))
         return self._out(np.asarray(base.predict_mean(Sc), dtype=np.float64))
 
     def close(self) -> None:
