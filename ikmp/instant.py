@@ -399,12 +399,12 @@ class InstantKMP(KMPBase):
         self._Bmu, self._columns = Bmu, columns
 
     def _release(self, snap: dict[str, Any]) -> bool:
-        qp = self._valid_products()
+        qps = self._valid_products()
         folded = super()._release(snap)
         if folded:
             self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
-        if qp is not None:  # a fold rewrites W's parts, not W: the products still hold
-            self._qp = replace(qp, version=self._Wc.version)
+        # A fold rewrites W's parts, not W: the products still hold.
+        self._qps = [replace(qp, version=self._Wc.version) for qp in qps]
         return folded
 
     def _follow_products(
@@ -626,14 +626,14 @@ class InstantKMP(KMPBase):
         backup = self._set.copy()
         # What an update that couples the point to no other (in the truncated inverse) can
         # follow in O(n D): the mean solve's residual and the last queries' products.
-        mres, qp = self._mean_residual(), self._valid_products()
+        mres, qps = self._mean_residual(), self._valid_products()
         coef_old = self._coef
         if plan.kind != "append":
             k_old = self._K[j, :].copy()  # the exact coupling column of the point leaving slot j
             k_old[j] = 0.0
             if plan.kind == "delete":
                 k = k_old
-        follow = self._follow_products(plan, prepared, supports, J) if qp is not None else None
+        follow = self._follow_products(plan, prepared, supports, J) if qps else None
         self._kernel_update(plan)
         self._set.commit(plan, point, None if plan.kind == "delete" else P_new)
         self._columns.clear()
@@ -693,22 +693,24 @@ class InstantKMP(KMPBase):
         else:  # carried through one more update, or computed afresh from the kernel cache
             follows = self._mres[4] + 1 if known is not None and self._mres is not None else 0
             self._mres = (self._coef, Wm.version, *self._stopped, follows)
-        self._qp = None
-        if qp is not None:
-            Wc = self._Wc
+        Wc = self._Wc
+        followed = []
+        for qp in qps:
             if plan.kind == "delete":
-                self._qp = deleted_products(qp, k, j, Wc, follow)
-            else:
-                assert plan.s is not None and plan.sigma is not None
-                G = np.eye(D) + self.lambda_cov * plan.sigma
-                kq_new = rbf(qp.Sq, plan.s[None, :], self.kh)[:, 0]
-                Gamma_inv = prepared[-1][1] if plan.kind == "append" else prepared[-1][1][D:, D:]
-                if plan.kind == "replace":  # eq. (12) at slot j, then eq. (15) into it
-                    assert follow is not None
-                    qp = deleted_products(qp, k_old, j, Wc, follow[:3], keep_slot=True)
-                    follow = (supports[-1], *follow[3:])
-                slot = j if plan.kind == "replace" else None
-                self._qp = appended_products(qp, k, kq_new, Gamma_inv, G, Wc, follow, slot)
+                followed.append(deleted_products(qp, k, j, Wc, follow))
+                continue
+            assert plan.s is not None and plan.sigma is not None
+            G = np.eye(D) + self.lambda_cov * plan.sigma
+            kq_new = rbf(qp.Sq, plan.s[None, :], self.kh)[:, 0]
+            Gamma_inv = prepared[-1][1] if plan.kind == "append" else prepared[-1][1][D:, D:]
+            coupled = follow
+            if plan.kind == "replace":  # eq. (12) at slot j, then eq. (15) into it
+                assert follow is not None
+                qp = deleted_products(qp, k_old, j, Wc, follow[:3], keep_slot=True)
+                coupled = (supports[-1], *follow[3:])
+            slot = j if plan.kind == "replace" else None
+            followed.append(appended_products(qp, k, kq_new, Gamma_inv, G, Wc, coupled, slot))
+        self._qps = followed
         self._dirty = True
         try:
             if not (np.isfinite(self._coef).all() and math.isfinite(self._residual)):

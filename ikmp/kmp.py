@@ -179,6 +179,15 @@ class QueryProducts:
 #: (relative to the terms), so the carried residual stays at the rounding level.
 MAX_FOLLOWS = 32
 
+#: Query sets whose covariance products are kept and followed through updates, most recent
+#: first: a plot's grid and a single query (e.g. the robot's current time, which a mixture's
+#: mean needs the local covariances at) used in turn do not evict each other.
+KEEP_QUERY_SETS = 2
+
+
+def _same_queries(qp: QueryProducts, Sq: FloatArray) -> bool:
+    return qp.Sq.shape == Sq.shape and bool(np.array_equal(qp.Sq, Sq))
+
 
 class KMPBase(OnReference):
     """Shared state and prediction of the KMP models.
@@ -227,7 +236,7 @@ class KMPBase(OnReference):
         #: ``(r, |M| |x|)`` of the last solve that :meth:`_refine` returned unrefined, else None.
         self._stopped: tuple[FloatArray, FloatArray] | None = None
         #: The last queries' covariance products (see :class:`QueryProducts`), or None.
-        self._qp: QueryProducts | None = None
+        self._qps: list[QueryProducts] = []  # most recent first, see KEEP_QUERY_SETS
         self._refit()
         self._check_conditioning()
 
@@ -376,7 +385,7 @@ class KMPBase(OnReference):
             W.touch()
         self._Wm, self._Wc = snap["Wm"], snap["Wc"]
         self._coef = snap["coef"]
-        self._qp = None
+        self._qps = []
         self._stopped = None
         self._next_id, self.n_refits, self._residual, self._cov_residual = snap["scalars"]
 
@@ -584,7 +593,8 @@ class KMPBase(OnReference):
             if Q <= chunk:  # one batch: its products are kept for the next predict
                 qp = self._query_products(Sq, kq)
                 cov[:] = self._quadratic_form(kq, qp.T, qp.R)
-                self._qp = qp
+                others = [p for p in self._valid_products() if not _same_queries(p, Sq)]
+                self._qps = [qp, *others][:KEEP_QUERY_SETS]
             else:
                 for q0 in range(0, Q, chunk):
                     kc = kq[q0 : q0 + chunk]
@@ -597,26 +607,25 @@ class KMPBase(OnReference):
     def _query_products(self, Sq: FloatArray, kq: FloatArray) -> QueryProducts:
         """``T = W_c (kq (x) I)`` and its exact residual ``R`` at queries ``Sq``.
 
-        The last call's, when the covariance inverse has not changed since or its changes were
-        followed (:meth:`_valid_products`); else a product with ``W_c`` (over the rows the
-        queries see) and the residual from the kernel cache.
+        Kept ones (:data:`KEEP_QUERY_SETS`) at the same queries, when the covariance inverse has
+        not changed since or its changes were followed (:meth:`_valid_products`); else a product
+        with ``W_c`` (over the rows the queries see) and the residual from the kernel cache.
         """
-        qp = self._valid_products()
-        same = qp is not None and qp.Sq.shape == Sq.shape and np.array_equal(qp.Sq, Sq)
-        if qp is not None and same and np.array_equal(qp.kq, kq):
-            return qp
+        for qp in self._valid_products():
+            if _same_queries(qp, Sq) and np.array_equal(qp.kq, kq):
+                return qp
         W, D = self._Wc, self.output_dim
         T = W.dot_kron(kq, D).reshape(kq.shape[0] * D, -1)
         return QueryProducts(Sq.copy(), kq, T, self._cov_rhs_residual(kq, T), W, W.version)
 
-    def _valid_products(self) -> QueryProducts | None:
-        """The kept query products if they hold for the current covariance inverse."""
-        qp = self._qp
-        if qp is None or qp.follows >= MAX_FOLLOWS:
-            return None
-        if qp.W is self._Wc and qp.version == self._Wc.version:
-            return qp
-        return None
+    def _valid_products(self) -> list[QueryProducts]:
+        """The kept query products that hold for the current covariance inverse."""
+        W = self._Wc
+        return [
+            qp
+            for qp in self._qps
+            if qp.follows < MAX_FOLLOWS and qp.W is W and qp.version == W.version
+        ]
 
     def _quadratic_form(self, kq: FloatArray, T: FloatArray, R: FloatArray) -> FloatArray:
         """``k* (K + lambda_c Sigma)^-1 k*^T`` per query, ``k* = kq[q] (x) I_D``, refined.

@@ -286,9 +286,55 @@ def test_mixture_followed_products_after_every_operation() -> None:
         op = gen.next()
         apply_op(mix, op, ids)
         gen.commit(op)
-        followed += sum(m._valid_products() is not None for m in mix.models)  # type: ignore[attr-defined]
+        followed += sum(bool(m._valid_products()) for m in mix.models)  # type: ignore[attr-defined]
         c = compare(
             mix.predict(q), fused_direct(truths, q, p), fused_floor(truths, q, p, rng), p.alpha
         )
         assert c.ok, f"op {i} ({op.kind}): {c}"
     assert followed > 0.8 * 150 * M, followed
+
+
+@pytest.mark.parametrize("mixture", [False, True])
+def test_two_query_sets_in_turn_are_both_followed(
+    monkeypatch: pytest.MonkeyPatch, mixture: bool
+) -> None:
+    """A plot's grid and a single query (the app's robot time) predicted in turn after every
+    operation: both sets' products are kept and followed, so the grid's full residual is not
+    recomputed after each single-query prediction; every prediction equals the direct solve."""
+    from ikmp.kmp import KMPBase
+
+    fresh = {"grid": 0}
+    orig = KMPBase._cov_rhs_residual
+    grid = np.linspace(0.05, 0.95, 9)[:, None]
+
+    def spy(self, kq, T):  # type: ignore[no-untyped-def]
+        if kq.shape[0] == grid.shape[0] and T.shape[0] == kq.shape[0] * self.output_dim:
+            fresh["grid"] += 1
+        return orig(self, kq, T)
+
+    monkeypatch.setattr(KMPBase, "_cov_rhs_residual", spy)
+    rng, s, mu, sig, ref = _problem(40, 1, 2, seed=23)
+    p = Params(kh=4.0, lambda_mean=1.0, lambda_cov=0.5)
+    model: ikmp.InstantKMP | ikmp.MixtureKMP
+    if mixture:
+        model = ikmp.MixtureKMP(ref, n_models=2, **p.kwargs())
+        segs = _segments(model, 40, "uniform", 2)
+        truths = [Eq5Model(s[g], mu[g], sig[g], half_min_spacing(s)) for g in segs]
+    else:
+        model = ikmp.InstantKMP(ref, **p.kwargs())
+        truths = [Eq5Model(s, mu, sig)]
+    gen = OpGenerator(s, mu, truths, rng)
+    ids: dict[int, int] = {}
+    n_ops = 80
+    for i in range(n_ops):
+        op = gen.next()
+        apply_op(model, op, ids)
+        gen.commit(op)
+        one = rng.uniform(0.0, 1.0, (1, 1))
+        for q in (grid, one):
+            want, floor = fused_direct(truths, q, p), fused_floor(truths, q, p, rng)
+            c = compare(model.predict(q), want, floor, p.alpha)
+            assert c.ok, f"op {i} ({op.kind}): {c}"
+    # Without the second kept set every grid prediction would recompute (n_ops per model).
+    n_models = 2 if mixture else 1
+    assert fresh["grid"] < 0.3 * n_ops * n_models, fresh
