@@ -23,10 +23,11 @@ added): an update reads only the rows of the inverse for the points the new one 
 that none sees (a far local model of a mixture) is appended and deleted in O(N D): the inverse
 gains or loses a diagonal block and the mean solve's exact residual is updated from the exact
 kernel values (:func:`appended_residual`, :func:`deleted_residual`) instead of being recomputed
-with the kernel cache. The last queries' covariance products (:class:`~ikmp.kmp.QueryProducts`)
-are carried through every update by block elimination (:func:`appended_products`,
-:func:`deleted_products`), so a prediction at the same queries (a plot, a drag) needs no
-product of the kernel cache with all its columns.
+with the kernel cache. The covariance products of the last query sets
+(:class:`~ikmp.kmp.QueryProducts`, :data:`~ikmp.kmp.KEEP_QUERY_SETS`) are carried through
+every update by block elimination (:func:`appended_products`, :func:`deleted_products`), so a
+prediction at the same queries (a plot, a drag) needs no product of the kernel cache with all
+its columns.
 
 Drift guard. Every ``check_every`` operations the model measures the relative residual
 ``||(K + lambda Sigma) W v - v|| / ||v||`` of each inverse ``W`` on a random probe ``v``, and every
@@ -625,7 +626,7 @@ class InstantKMP(KMPBase):
         mu_old = self._set.mu.reshape(-1).copy()
         backup = self._set.copy()
         # What an update that couples the point to no other (in the truncated inverse) can
-        # follow in O(n D): the mean solve's residual and the last queries' products.
+        # follow in O(n D): the mean solve's residual and the kept query products.
         mres, qps = self._mean_residual(), self._valid_products()
         coef_old = self._coef
         if plan.kind != "append":

@@ -235,8 +235,9 @@ class KMPBase(OnReference):
         self._cov_residual = 0.0
         #: ``(r, |M| |x|)`` of the last solve that :meth:`_refine` returned unrefined, else None.
         self._stopped: tuple[FloatArray, FloatArray] | None = None
-        #: The last queries' covariance products (see :class:`QueryProducts`), or None.
-        self._qps: list[QueryProducts] = []  # most recent first, see KEEP_QUERY_SETS
+        #: The covariance products of the last query sets (see :class:`QueryProducts`), most
+        #: recent first, at most :data:`KEEP_QUERY_SETS`.
+        self._qps: list[QueryProducts] = []
         self._refit()
         self._check_conditioning()
 
