@@ -293,7 +293,7 @@ def _followed(
     qp: QueryProducts, kq: FloatArray, T: FloatArray, R: FloatArray, W: SymmetricInverse
 ) -> QueryProducts:
     """The products after one more followed update (``T``, ``R`` of shape ``(Q D, n D)``)."""
-    return QueryProducts(qp.Sq, kq, T, R, W, W.version, qp.follows + 1)
+    return QueryProducts(qp.Sq, kq, T, R, W, W.version, qp.follows + 1, qp.recurring)
 
 
 def kernel_support(k: FloatArray, max_trace: float, lam: float) -> FloatArray:

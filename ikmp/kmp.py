@@ -163,6 +163,8 @@ class QueryProducts:
     unless the model follows it (see :func:`ikmp.instant.appended_products`). ``follows`` counts
     the updates followed since ``R`` was last computed from the kernel cache: each adds its
     rounding to ``R``, so after :data:`MAX_FOLLOWS` the products are computed afresh.
+    ``recurring``: whether these queries were asked for before (only such sets are kept beside a
+    newer one, see :data:`KEEP_QUERY_SETS`).
     """
 
     Sq: FloatArray
@@ -172,6 +174,7 @@ class QueryProducts:
     W: SymmetricInverse
     version: int
     follows: int = 0
+    recurring: bool = False
 
 
 #: Updates an exact residual is carried through (:class:`QueryProducts`, the mean solve's in
@@ -181,8 +184,12 @@ MAX_FOLLOWS = 32
 
 #: Query sets whose covariance products are kept and followed through updates, most recent
 #: first: a plot's grid and a single query (e.g. the robot's current time, which a mixture's
-#: mean needs the local covariances at) used in turn do not evict each other.
+#: mean needs the local covariances at) used in turn do not evict each other. Beside the
+#: newest set only recurring ones are kept (queries asked for before, among the last
+#: :data:`SEEN_QUERY_SETS`): queries that change every time (a model driven by another's
+#: output, a new robot time) are not followed for nothing.
 KEEP_QUERY_SETS = 2
+SEEN_QUERY_SETS = 4
 
 
 def _same_queries(qp: QueryProducts, Sq: FloatArray) -> bool:
@@ -238,6 +245,7 @@ class KMPBase(OnReference):
         #: The covariance products of the last query sets (see :class:`QueryProducts`), most
         #: recent first, at most :data:`KEEP_QUERY_SETS`.
         self._qps: list[QueryProducts] = []
+        self._seen: list[FloatArray] = []  # the last query sets asked for (SEEN_QUERY_SETS)
         self._refit()
         self._check_conditioning()
 
@@ -594,7 +602,9 @@ class KMPBase(OnReference):
             if Q <= chunk:  # one batch: its products are kept for the next predict
                 qp = self._query_products(Sq, kq)
                 cov[:] = self._quadratic_form(kq, qp.T, qp.R)
-                others = [p for p in self._valid_products() if not _same_queries(p, Sq)]
+                others = [
+                    p for p in self._valid_products() if p.recurring and not _same_queries(p, Sq)
+                ]
                 self._qps = [qp, *others][:KEEP_QUERY_SETS]
             else:
                 for q0 in range(0, Q, chunk):
@@ -614,10 +624,15 @@ class KMPBase(OnReference):
         """
         for qp in self._valid_products():
             if _same_queries(qp, Sq) and np.array_equal(qp.kq, kq):
+                qp.recurring = True
                 return qp
+        seen = any(s.shape == Sq.shape and np.array_equal(s, Sq) for s in self._seen)
+        if not seen:
+            self._seen = [Sq.copy(), *self._seen][:SEEN_QUERY_SETS]
         W, D = self._Wc, self.output_dim
         T = W.dot_kron(kq, D).reshape(kq.shape[0] * D, -1)
-        return QueryProducts(Sq.copy(), kq, T, self._cov_rhs_residual(kq, T), W, W.version)
+        R = self._cov_rhs_residual(kq, T)
+        return QueryProducts(Sq.copy(), kq, T, R, W, W.version, recurring=seen)
 
     def _valid_products(self) -> list[QueryProducts]:
         """The kept query products that hold for the current covariance inverse."""

@@ -338,3 +338,19 @@ def test_two_query_sets_in_turn_are_both_followed(
     # Without the second kept set every grid prediction would recompute (n_ops per model).
     n_models = 2 if mixture else 1
     assert fresh["grid"] < 0.3 * n_ops * n_models, fresh
+
+
+def test_queries_that_change_every_time_are_not_kept_beside() -> None:
+    """A model driven by another's output (new queries at every prediction): only the newest
+    set's products are kept, so updates do not follow sets no prediction will ask for again."""
+    rng, *_, ref = _problem(30, 1, 2, seed=29)
+    model = ikmp.InstantKMP(ref, kh=4.0, lambda_mean=1.0, lambda_cov=0.5)
+    for _ in range(6):
+        model.predict(rng.uniform(0.0, 1.0, (5, 1)))
+        assert len(model._valid_products()) == 1
+        model.add_via_point(rng.uniform(0.0, 1.0), rng.standard_normal(2), 1e-6)
+    grid = np.linspace(0.1, 0.9, 7)[:, None]
+    for _ in range(3):  # a recurring set next to the changing ones is kept
+        model.predict(grid)
+        model.predict(rng.uniform(0.0, 1.0, (5, 1)))
+    assert len(model._valid_products()) == 2
