@@ -197,6 +197,10 @@ class SymmetricInverse:
         self.version = next(_versions)
         self.U = np.concatenate([self.U, U], axis=1) if self.rank else U
         self.S = _blockdiag(self.S, S)
+        return self._fold_if_due()
+
+    def _fold_if_due(self) -> bool:
+        """Fold once the rank passes ``max_rank`` (unless held); True when it folded."""
         if self.rank > self.max_rank and not self.hold:
             self.flush()
             return True
@@ -208,8 +212,8 @@ class SymmetricInverse:
         Rows ``i:i+b`` of the buffer are C-contiguous over its whole width ``c``, so their
         transpose is a Fortran array BLAS updates in place (``C += U V^T``, no temporary); ``U``
         is padded with zeros to ``c`` rows, so the columns past ``m`` gain exact zeros (at most
-        ``slack / m`` more flops than the ``(m, m)`` block alone; measured 1.3 vs 1.7 ms at
-        m = 750 and 20 vs 24 ms at m = 3000 against a product and an addition, 2 threads).
+        ``slack / m`` more flops than the ``(m, m)`` block alone, and no temporary of the block's
+        size to write and read again).
         """
         if not self.rank:
             return
@@ -255,19 +259,20 @@ class SymmetricInverse:
         U = np.zeros((m2, r + D))
         U[:m, :r] = self.U
         U[:m, r:] = u
-        self.U = np.empty((m2, 0))  # add() below appends U's columns to an empty correction
-        S = self.S
-        self.S = np.empty((0, 0))
-        folded = self.add(U, _blockdiag(S, Gamma_inv))
-        return folded
+        self.U = U
+        self.S = _blockdiag(self.S, Gamma_inv)
+        return self._fold_if_due()
 
-    def delete(self, j: int, D: int, w: FloatArray | None = None) -> tuple[FloatArray, bool]:
+    def delete(
+        self, j: int, D: int, w: FloatArray | None = None, WJJ_inv: FloatArray | None = None
+    ) -> tuple[FloatArray, bool]:
         """Eq. (12): drop block ``j`` in place; the last block moves into slot ``j``.
 
         ``W' = W - w W_JJ^-1 w^T`` (``w = W[:, J]``) is zero in block ``J``; swapping blocks ``j``
         and ``last`` (the permutation of eq. 9) and shrinking gives the inverse without slot ``j``.
 
-        ``w`` may be passed when already computed (``columns(j, D)``).
+        ``w`` (``columns(j, D)``) and ``WJJ_inv`` (``W_JJ^-1``) may be passed when already
+        computed.
 
         Returns
         -------
@@ -278,7 +283,8 @@ class SymmetricInverse:
         self.version = next(_versions)
         if w is None:
             w = self.columns(j, D)
-        WJJ_inv = chol_inv(w[J], "the removed block of the inverse (eq. 12)")
+        if WJJ_inv is None:
+            WJJ_inv = chol_inv(w[J], "the removed block of the inverse (eq. 12)")
         BJ = self.B_columns(j, D).copy()
         m = self._m
         last = m // D - 1

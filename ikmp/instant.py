@@ -432,11 +432,7 @@ class InstantKMP(KMPBase):
                 return None
             w = X.copy()
             w[J] = 0.0
-            return (
-                w,
-                chol_inv(X[J], "the removed block of the inverse (eq. 12)"),
-                self._matvec(lam, w),
-            )
+            return (w, Y, self._matvec(lam, w))  # Y = W_JJ^-1
         # A replacement: U = [w, v] and C = blockdiag(-W_JJ^-1, Gamma^-1) (replace_factors).
         wu = X.copy()
         wu[J] = 0.0
@@ -616,8 +612,8 @@ class InstantKMP(KMPBase):
             else:
                 for W, _ in mats:
                     w = W.columns(j, D)
-                    chol_inv(w[J], "the removed block of the inverse (eq. 12)")
-                    prepared.append((w, w))
+                    WJJ_inv = chol_inv(w[J], "the removed block of the inverse (eq. 12)")
+                    prepared.append((w, WJJ_inv))
         except NotPositiveDefinite as exc:
             log.warning("iKMP incremental update failed (%s); refitting", exc)
             self._columns.clear()
@@ -648,7 +644,7 @@ class InstantKMP(KMPBase):
             elif plan.kind == "append":
                 f = W.append(X, Y)  # B gains the border of eq. (15)
             else:
-                BJ, f = W.delete(j, D, X)
+                BJ, f = W.delete(j, D, X, Y)
                 if W is Wm and not f:  # B loses block J, block `last` moves into J (eq. 9)
                     Bmu = Bmu - BJ @ mu_old[J]
                     L = slice(len(Bmu) - D, len(Bmu))
