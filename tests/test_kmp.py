@@ -341,15 +341,15 @@ def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
     from ikmp._inverse import SymmetricInverse
 
     held: list[int] = []
-    orig = SymmetricInverse.add
+    orig = SymmetricInverse._fold_if_due  # every deferred term (add, append) passes here
 
-    def spy(self, U, S):  # type: ignore[no-untyped-def]
-        out = orig(self, U, S)
+    def spy(self):  # type: ignore[no-untyped-def]
+        out = orig(self)
         if self.hold:
             held.append(self.rank)
         return out
 
-    monkeypatch.setattr(SymmetricInverse, "add", spy)
+    monkeypatch.setattr(SymmetricInverse, "_fold_if_due", spy)
     with pytest.raises(ValueError, match="ill-conditioned"):
         m.add_via_point(t[3] + 1e-8, [5.0, 5.0], 1e-12 * np.eye(2))
     _assert_same(_state(m, q), before)
