@@ -1,11 +1,12 @@
 """A symmetric inverse kept as a dense matrix plus a deferred low-rank correction.
 
-``W = B + U S U^T``: ``B`` is dense ``(m, m)``, ``U`` is ``(m, r)`` and ``S`` ``(r, r)``, both
-symmetric. Incremental updates append columns to ``U`` instead of rewriting ``B``; every product
-with ``W`` is one read of ``B`` plus O(m r) work, and ``B`` absorbs the correction (one gemm pass)
-once the rank passes ``max_rank``. The arithmetic is that of applying each update at once; only the
-time it is applied differs, so a stream of updates costs one read of ``B`` each instead of a read
-and a write.
+``W = B + U S U^T``: ``B`` is dense ``(m, m)``, ``U`` is ``(m, r)`` and ``S`` ``(r, r)`` (``B``
+and ``S`` symmetric). Incremental updates append columns to ``U`` instead of rewriting ``B``;
+every product with ``W`` is one read of ``B`` plus O(m r) work, and ``B`` absorbs the correction
+(one gemm pass) once the rank passes ``max_rank``. ``U`` is the leading block of a buffer with
+room for more rows and columns, so an update writes only its own (no copy of ``U``). The
+arithmetic is that of applying each update at once; only the time it is applied differs, so a
+stream of updates costs one read of ``B`` each instead of a read and a write.
 
 ``B`` is the leading ``(m, m)`` block of a larger buffer, so that a point can be appended (eq. 15)
 or deleted (eq. 12) without copying the matrix: the bordered inverse of eq. (15) is ``B`` with its
@@ -30,6 +31,10 @@ from ._validation import FloatArray
 MAX_RUNS = 8
 
 _versions = itertools.count()
+
+#: ``(buffer, m, U's buffer, r, S, version, swaps recorded)``: what :meth:`SymmetricInverse.hold`
+#: returns and :meth:`SymmetricInverse.restore` brings back.
+InverseState = tuple[FloatArray, int, FloatArray, int, FloatArray, int, int]
 
 
 class NotPositiveDefinite(ValueError):
@@ -92,25 +97,58 @@ class SymmetricInverse:
         self._m = buf.shape[0] if m is None else int(m)
         self.max_rank = max_rank
         self.slack = slack
-        self.U = np.empty((self._m, 0))
+        #: ``U = _Ubuf[:m, :r]``; rows and columns past those are scratch.
+        self._Ubuf = np.empty((buf.shape[0], 0))
+        self._r = 0
         self.S = np.empty((0, 0))
-        #: While True, :meth:`add` does not fold (a change that may be undone, see
-        #: ``KMPBase._snapshot``): ``B`` is then only written outside its ``(m, m)`` block,
-        #: except by the block swaps of :meth:`delete`, which are recorded in ``swaps``.
-        self.hold = False
+        #: Open :meth:`hold` calls (changes that may be undone, see ``KMPBase._snapshot``; they
+        #: nest). While any is open nothing folds, ``B`` and ``U`` are written only outside the
+        #: blocks they had, and the block swaps of :meth:`delete` are recorded in ``swaps``.
+        self.holds = 0
         #: ``(buf, j0, l0, D, m)`` for each swap of blocks ``j0:j0+D`` and ``l0:l0+D`` of
-        #: ``buf[:m, :m]`` made while held; :meth:`undo_swaps` reverts those of the buffer.
+        #: ``buf[:m, :m]`` made while held; :meth:`restore` reverts those since its hold.
         self.swaps: list[tuple[FloatArray, int, int, int, int]] = []
         #: Changes with every change of ``W`` (unique across instances): caches of products
         #: with ``W`` kept elsewhere record the version they hold for.
         self.version = next(_versions)
 
-    def undo_swaps(self) -> None:
-        """Revert the block swaps of the buffer recorded while held (latest first); exact."""
-        for buf, j0, l0, D, m in reversed(self.swaps):
+    @property
+    def U(self) -> FloatArray:
+        """The deferred term's factor, a view ``(m, r)`` (rows strided by the buffer's width)."""
+        return self._Ubuf[: self._m, : self._r]
+
+    def hold(self) -> InverseState:
+        """Hold folding off until :meth:`release`, and return the state :meth:`restore` brings
+        back (O(1): while held, updates write inside the current ``B`` and ``U`` only by the
+        recorded swaps). Holds nest."""
+        self.holds += 1
+        return (self._buf, self._m, self._Ubuf, self._r, self.S, self.version, len(self.swaps))
+
+    def restore(self, state: InverseState) -> None:
+        """Undo every change since :meth:`hold` returned ``state``, bit for bit, and end that
+        hold."""
+        self._buf, self._m, self._Ubuf, self._r, self.S, self.version, n_swaps = state
+        for buf, j0, l0, D, m in reversed(self.swaps[n_swaps:]):
             if buf is self._buf:  # (a buffer regrown since then left this one untouched)
                 _swap_blocks(buf[:m, :m], slice(j0, j0 + D), slice(l0, l0 + D))
-        self.swaps.clear()
+        del self.swaps[n_swaps:]
+        self.holds -= 1
+
+    def release(self) -> None:
+        """Keep the changes since the last :meth:`hold`; the last release allows folding again
+        (the caller folds, see ``KMPBase._release``)."""
+        self.holds -= 1
+        if not self.holds:
+            self.swaps.clear()
+
+    def _reserve(self, rows: int, cols: int) -> None:
+        """Room in ``U``'s buffer for ``rows`` rows and ``cols`` columns (a copy when it grows)."""
+        R, C = self._Ubuf.shape
+        if rows <= R and cols <= C:
+            return
+        buf = np.empty((max(rows, R, self._buf.shape[0]), max(cols, self.max_rank + cols, 2 * C)))
+        buf[: self._m, : self._r] = self.U
+        self._Ubuf = buf
 
     @property
     def B(self) -> FloatArray:
@@ -125,7 +163,7 @@ class SymmetricInverse:
     @property
     def rank(self) -> int:
         """Rank of the deferred correction."""
-        return int(self.U.shape[1])
+        return self._r
 
     # ------------------------------------------------------------------ products
     def dot(self, X: FloatArray) -> FloatArray:
@@ -153,10 +191,9 @@ class SymmetricInverse:
         """``W (kq[q] (x) I_D)`` for every row of kq, as an array ``(Q, D, m)``."""
         out = self.dot_kron_B(kq, D)
         if self.rank:
-            Q, r = kq.shape[0], self.rank
-            n = self._m // D
-            KU = (kq @ self.U.reshape(n, D * r)).reshape(Q, D, r)
-            out += (KU @ self.S) @ self.U.T
+            U = self.U
+            KU = np.stack([kq @ U[d::D] for d in range(D)], axis=1)  # (Q, D, r)
+            out += (KU @ self.S) @ U.T
         return out
 
     def dot_kron_B(self, kq: FloatArray, D: int) -> FloatArray:
@@ -202,13 +239,16 @@ class SymmetricInverse:
     def add(self, U: FloatArray, S: FloatArray) -> bool:
         """``W += U S U^T`` (deferred). Returns True when this folded the correction into B."""
         self.version = next(_versions)
-        self.U = np.concatenate([self.U, U], axis=1) if self.rank else U
+        m, r, k = self._m, self._r, U.shape[1]
+        self._reserve(m, r + k)
+        self._Ubuf[:m, r : r + k] = U
+        self._r = r + k
         self.S = _blockdiag(self.S, S)
         return self._fold_if_due()
 
     def _fold_if_due(self) -> bool:
         """Fold once the rank passes ``max_rank`` (unless held); True when it folded."""
-        if self.rank > self.max_rank and not self.hold:
+        if self.rank > self.max_rank and not self.holds:
             self.flush()
             return True
         return False
@@ -237,7 +277,7 @@ class SymmetricInverse:
                 )
                 if not np.shares_memory(out, rows):  # a BLAS wrapper that copied
                     rows[...] = out.T
-        self.U = np.empty((m, 0))
+        self._r = 0
         self.S = np.empty((0, 0))
 
     def append(self, u: FloatArray, Gamma_inv: FloatArray) -> bool:
@@ -253,20 +293,26 @@ class SymmetricInverse:
         self.version = next(_versions)
         if m2 > self._buf.shape[0]:
             self._buf = padded_square(self.B, m2 + self.slack)
+        elif self.holds and any(sw[0] is self._buf for sw in self.swaps):
+            # A deletion since the hold moved a block into the rows written now: the swap is
+            # undone on the held buffer, so write into a copy.
+            self._buf = self._buf.copy()
         uG = u @ Gamma_inv
         self._buf[:m, m:m2] = -uG
         self._buf[m:m2, :m] = -uG.T
         self._buf[m:m2, m:m2] = Gamma_inv
+        r = self._r
+        coupled = bool(u.any())
+        self._reserve(m2, r + D if coupled else r)
+        Ub = self._Ubuf
+        Ub[m:m2, :r] = 0.0  # the new point's rows of the earlier terms
         self._m = m2
-        if not u.any():
-            self.U = np.concatenate([self.U, np.zeros((D, self.rank))], axis=0)
+        if not coupled:
             return False
-        # The deferred term u G u^T of the old rows: U and S gain D columns (one copy of U).
-        r = self.rank
-        U = np.zeros((m2, r + D))
-        U[:m, :r] = self.U
-        U[:m, r:] = u
-        self.U = U
+        # The deferred term u G u^T of the old rows: U and S gain D columns (written in place).
+        Ub[:m, r : r + D] = u
+        Ub[m:m2, r : r + D] = 0.0
+        self._r = r + D
         self.S = _blockdiag(self.S, Gamma_inv)
         return self._fold_if_due()
 
@@ -303,14 +349,14 @@ class SymmetricInverse:
         if j != last:
             L = slice(last * D, m)
             _swap_blocks(self.B, J, L)
-            if self.hold:  # undone by a restore: B's swap is recorded, U is not written
+            if self.holds:  # undone by a restore: B's swap is recorded, U's buffer is copied
                 self.swaps.append((self._buf, J.start, L.start, D, m))
-                self.U = self.U.copy()
-            tmp = self.U[J].copy()
-            self.U[J] = self.U[L]
-            self.U[L] = tmp
+                self._Ubuf = self._Ubuf.copy()
+            U = self.U
+            tmp = U[J].copy()
+            U[J] = U[L]
+            U[L] = tmp
         self._m = m - D
-        self.U = np.ascontiguousarray(self.U[: m - D])
         return BJ, folded
 
     def dense(self) -> FloatArray:

@@ -423,13 +423,13 @@ class KMPBase(OnReference):
         O(N D^2): the inverses are kept by reference with their deferred terms (an update
         replaces those and writes only outside the dense part ``B``), and folding the deferred
         terms into ``B`` is held off until :meth:`_release`; the kernel cache is recomputed on
-        a restore (the same values: the kernel is evaluated elementwise).
+        a restore (the same values: the kernel is evaluated elementwise). Snapshots nest: a
+        caller's snapshot holds across the transactions of the changes it makes
+        (:meth:`ikmp.pose.DualArmPoseKMP._both_or_neither`).
         """
         inverses = []
         for W in {id(self._Wm): self._Wm, id(self._Wc): self._Wc}.values():
-            W.hold = True
-            W.swaps.clear()
-            inverses.append((W, W._buf, W._m, W.U, W.S, W.version))
+            inverses.append((W, W.hold()))
         return {
             "set": self._set.copy(),
             "inverses": inverses,
@@ -445,11 +445,10 @@ class KMPBase(OnReference):
         """Undo every change since :meth:`_snapshot` returned ``snap``."""
         self._set = snap["set"]
         self._K = rbf(self._set.s, self._set.s, self.kh)
-        for W, buf, m, U, S, version in snap["inverses"]:
-            W._buf, W._m, W.U, W.S = buf, m, U, S
-            W.undo_swaps()  # a deletion's block swaps, the one write inside B while held
-            W.hold = False
-            W.version = version  # W is again what it was: products kept for it hold again
+        for W, state in snap["inverses"]:
+            # Parts, a deletion's block swaps (the one write inside B while held) and version:
+            # W is again what it was, so products kept for it hold again.
+            W.restore(state)
         self._Wm, self._Wc = snap["Wm"], snap["Wc"]
         self._coef = snap["coef"]
         self._qps, self._stopped = snap["caches"]
@@ -460,12 +459,11 @@ class KMPBase(OnReference):
 
         Returns True when the mean inverse folded its deferred terms into ``B``.
         """
-        for W, *_ in snap["inverses"]:
-            W.hold = False
-            W.swaps.clear()
+        for W, _ in snap["inverses"]:
+            W.release()
         folded = False
         for W in {id(self._Wm): self._Wm, id(self._Wc): self._Wc}.values():
-            if W.rank > W.max_rank:
+            if W.rank > W.max_rank and not W.holds:  # (an outer snapshot still holds it)
                 W.flush()
                 folded = folded or W is self._Wm
         return folded

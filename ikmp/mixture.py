@@ -252,6 +252,25 @@ class MixtureKMP(OnReference):
             self._weights = weights  # eq. (17)'s weights hold again for the restored models
             raise failed[0]
 
+    def _snapshot(self) -> dict[str, Any]:
+        """Every local model's snapshot (:meth:`ikmp.KMP._snapshot`) and the mixture's own
+        state: for a caller that changes the mixture and other models all or nothing (nests)."""
+        return {
+            "models": [m._snapshot() for m in self.models],
+            "own": (copy_points(self._via), self._next_id, self._weights),
+        }
+
+    def _restore(self, snap: dict[str, Any]) -> None:
+        """Undo every change since :meth:`_snapshot` returned ``snap``, bit for bit."""
+        for m, s in zip(self.models, snap["models"], strict=True):
+            m._restore(s)
+        self._via, self._next_id, self._weights = snap["own"]
+
+    def _release(self, snap: dict[str, Any]) -> None:
+        """Keep the changes since :meth:`_snapshot` returned ``snap``."""
+        for m, s in zip(self.models, snap["models"], strict=True):
+            m._release(s)
+
     @one_thread()
     def move_via_point(self, vid: int, mu_bar: ArrayLike) -> None:
         """Move a desired point's mean in every local model."""

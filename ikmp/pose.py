@@ -79,7 +79,7 @@ large their finite components (the norm is taken without overflow); a quaternion
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
 
@@ -1002,23 +1002,22 @@ class DualArmPoseKMP:
         """Desire ``right_pose`` at time ``t`` and ``left_pose`` when the right arm is at
         ``right_pose``; ``sigma_*`` as in :meth:`PoseKMP.add_via_point`. Returns an id.
 
-        On a ``ValueError`` nothing changes: the arguments of both arms are validated before
-        either arm changes (each arm's own update is all or nothing). Only when the left arm then
-        refuses its point numerically (an ill-conditioned set) does the right arm take its point
-        back, by a removal: the same point set and id counter, predictions equal to rounding.
+        On a ``ValueError`` nothing changes, bit for bit: the arguments of both arms are
+        validated before either arm changes, and a numerical refusal of the left arm (an
+        ill-conditioned set) undoes the right arm's point too (:meth:`_both_or_neither`).
         """
         # Every argument of both arms is validated before either arm changes.
         R = _pose_array(right_pose, "right_pose")
         self.right._check_point(t, R, sigma_right, ("t", "right_pose", "sigma_right"))
         self.left._check_point(R, left_pose, sigma_left, ("right_pose", "left_pose", "sigma_left"))
-        right_next = self.right.model._next_id
-        rid = self.right.add_via_point(t, R, sigma_right)
-        try:
-            lid = self.left.add_via_point(R, left_pose, sigma_left)
-        except ValueError:
-            self.right.remove_via_point(rid)
-            self.right.model._next_id = right_next
-            raise
+        ids: list[int] = []
+
+        def change() -> None:
+            ids.append(self.right.add_via_point(t, R, sigma_right))
+            ids.append(self.left.add_via_point(R, left_pose, sigma_left))
+
+        self._both_or_neither(change)
+        rid, lid = ids
         vid = self._next_id
         self._pairs[vid] = _Pair(rid, lid, R)
         self._next_id += 1
@@ -1031,9 +1030,8 @@ class DualArmPoseKMP:
 
         A new right pose is a drag for the right arm (only its mean changes) but a new *input* for
         the left arm: its desired point is removed and added again (eq. 5 anew), keeping its left
-        pose unless ``left_pose`` is given. On a ``ValueError`` nothing changes: the arguments of
-        both arms are validated first; a numerical refusal of the left arm is taken back as in
-        :meth:`add_via_point` (the right arm's mean dragged back).
+        pose unless ``left_pose`` is given. On a ``ValueError`` nothing changes, bit for bit, as in
+        :meth:`add_via_point`.
         """
         pair = self._check_id(vid)
         if right_pose is None:
@@ -1050,33 +1048,45 @@ class DualArmPoseKMP:
         self.left._check_point(
             new_right, new_left, old_left.sigma, ("right_pose", "left_pose", "sigma_left")
         )
-        old_mu = self.right.model.via_points[pair.right_id].mu  # chart coordinates, as stored
-        self.right.move_via_point(pair.right_id, new_right)
-        left_next = self.left.model._next_id
-        lid: int | None = None
-        try:
-            lid = self.left.add_via_point(new_right, new_left, old_left.sigma)
+        ids: list[int] = []
+
+        def change() -> None:
+            self.right.move_via_point(pair.right_id, new_right)
+            ids.append(self.left.add_via_point(new_right, new_left, old_left.sigma))
             self.left.remove_via_point(pair.left_id)
-        except ValueError:
-            if lid is not None:  # the old point's removal was refused: the new one out again
-                self.left.remove_via_point(lid)
-                self.left.model._next_id = left_next
-            self.right.model.move_via_point(pair.right_id, old_mu)
-            raise
-        pair.left_id, pair.right_pose = lid, new_right
+
+        self._both_or_neither(change)
+        pair.left_id, pair.right_pose = ids[0], new_right
 
     def remove_via_point(self, vid: int) -> None:
-        """Remove point ``vid`` from both arms (when the left arm refuses the removal
-        numerically, the right arm's point is added back under its id)."""
+        """Remove point ``vid`` from both arms (or, on a ``ValueError``, from neither)."""
         pair = self._check_id(vid)
-        right_point = self.right.model.via_points[pair.right_id]
-        self.right.remove_via_point(pair.right_id)
-        try:
+
+        def change() -> None:
+            self.right.remove_via_point(pair.right_id)
             self.left.remove_via_point(pair.left_id)
-        except ValueError:
-            self.right.model._add(pair.right_id, right_point)
-            raise
+
+        self._both_or_neither(change)
         del self._pairs[vid]
+
+    def _both_or_neither(self, change: Callable[[], None]) -> None:
+        """Run ``change`` (of both arms' models) all or nothing: on a ``ValueError`` both models
+        are restored from their snapshots exactly as they were (the snapshots nest with each
+        model's own, see :meth:`ikmp.KMP._snapshot`)."""
+        models = (self.right.model, self.left.model)
+        snaps = [m._snapshot() for m in models]
+        try:
+            change()
+        except ValueError:
+            for m, snap in zip(models, snaps, strict=True):
+                m._restore(snap)
+            raise
+        except BaseException:  # not a refusal (e.g. interrupted): keep what was done
+            for m, snap in zip(models, snaps, strict=True):
+                m._release(snap)
+            raise
+        for m, snap in zip(models, snaps, strict=True):
+            m._release(snap)
 
     def _check_id(self, vid: int) -> _Pair:
         if (

@@ -324,6 +324,45 @@ def test_nearly_duplicate_points_equal_direct_solve(name: str) -> None:
         assert c.err_cov <= 100 * c.floor_cov, str(c)
 
 
+@pytest.mark.parametrize("name", ["InstantKMP", "MixtureKMP"])
+def test_nested_snapshot_restores_bit_exactly(name: str) -> None:
+    """An outer snapshot (a caller changing several models all or nothing, e.g. both arms of
+    ikmp.pose.DualArmPoseKMP) holds folds through the inner transactions of later changes: adds
+    past max_rank, a removal that swaps blocks of the inverse, an append after that removal.
+    Restoring it gives the model back bit for bit, and later results equal a twin's that never
+    saw those changes."""
+    _, s, mu, _, ref = _ref(30, 1, 2, seed=4)
+    kw = dict(kh=2.0, lambda_mean=1.0, lambda_cov=2.0, max_rank=4)
+
+    def make() -> Any:
+        if name == "MixtureKMP":
+            return ikmp.MixtureKMP(ref, n_models=3, **kw)
+        return ikmp.InstantKMP(ref, **kw)
+
+    m, twin = make(), make()
+    q = np.linspace(-0.5, 5.5, 13)
+    for model in (m, twin):
+        model.add_via_point(s[5], mu[5] + 0.3, 1e-9)  # a replacement
+        first = model.add_via_point(0.5 * (s[12] + s[13]), mu[12], 1e-9)  # an append
+        model.add_via_point(s[20], mu[20] - 0.2, 1e-9)
+        model.predict(q)
+    before = _state(m, q)
+    snap = m._snapshot()
+    m.add_via_point(s[25], mu[25] + 0.1, 1e-9)
+    m.add_via_point(0.5 * (s[2] + s[3]), mu[2], 1e-9)  # past max_rank: held, not folded
+    m.remove_via_point(first)  # a block swap of the inverse (not the last slot)
+    m.add_via_point(0.5 * (s[8] + s[9]), mu[8], 1e-6)  # appended into the swapped rows
+    m.predict(q)
+    m._restore(snap)
+    _assert_same(_state(m, q), before)
+    twin.predict(q)
+    for model in (m, twin):
+        model.add_via_point(s[17], mu[17] + 0.2, 1e-9)
+        model.remove_via_point(first)
+        model.add_via_point(0.5 * (s[26] + s[27]), mu[26], 1e-9)
+    _assert_same(_state(m, q), _state(twin, q))
+
+
 @pytest.mark.parametrize("max_rank", [2, 3])
 def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
     monkeypatch: pytest.MonkeyPatch, max_rank: int
@@ -350,7 +389,7 @@ def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
 
     def spy(self):  # type: ignore[no-untyped-def]
         out = orig(self)
-        if self.hold:
+        if self.holds:
             held.append(self.rank)
         return out
 

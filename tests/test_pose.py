@@ -937,25 +937,46 @@ def test_dual_arm_validates_both_arms_before_changing_either(
     assert (dual._next_id, dual.right.model._next_id, dual.left.model._next_id) == counters
     assert dual.via_points.keys() == via.keys()
 
-    # a numerical refusal of the left arm, after both arms' arguments passed: the right arm's
-    # point (or drag) is taken back, with its id counter
-    def refuse(*args: Any, **kw: Any) -> int:
-        raise ValueError("K + lambda Sigma is numerically singular (test)")
+    # A numerical refusal of the left arm after both arms' arguments passed, before or after
+    # the left arm changed itself: both arms come back bit for bit, with their id counters.
+    def refusing(method: Any) -> Any:
+        def call(*args: Any, **kw: Any) -> Any:
+            method(*args, **kw)  # the change is made, then refused
+            raise ValueError("K + lambda Sigma is numerically singular (test)")
 
-    left_add = dual.left.add_via_point
-    dual.left.add_via_point = refuse  # type: ignore[method-assign]
-    for call in (
-        lambda: dual.add_via_point(*points["place"]),
-        lambda: dual.move_via_point(vid, right_pose=points["place"][1]),
+        return call
+
+    twin = P.DualArmPoseKMP.from_transport(flipped, n_points=60, model=model)
+    twin.add_via_point(*points["start"])
+    twin.add_via_point(t_pick, r, lp)
+    twin.predict(t)  # the same queries as the model refused (kept query products, see ikmp.kmp)
+    add = lambda: dual.add_via_point(*points["place"])  # noqa: E731
+    move = lambda: dual.move_via_point(vid, right_pose=points["place"][1])  # noqa: E731
+    remove = lambda: dual.remove_via_point(vid)  # noqa: E731
+    # (the left arm's removal in a move comes after its addition of the new point)
+    for name, call in (
+        ("add_via_point", add),
+        ("add_via_point", move),
+        ("remove_via_point", move),
+        ("remove_via_point", remove),
     ):
+        original = getattr(dual.left, name)
+        setattr(dual.left, name, refusing(original))
         with pytest.raises(ValueError, match="numerically singular"):
             call()
+        setattr(dual.left, name, original)
         for a, b in zip(dual.predict(t), before, strict=True):
-            assert_allclose(a, b, rtol=0, atol=1e-10)  # an instant removal: measured 2e-12
+            np.testing.assert_array_equal(a, b)
         assert (dual._next_id, dual.right.model._next_id, dual.left.model._next_id) == counters
+        assert dual.via_points.keys() == via.keys()
         assert len(dual.right.via_points) == len(dual.left.via_points) == 2
-    dual.left.add_via_point = left_add  # type: ignore[method-assign]
-    assert dual.add_via_point(*points["place"]) == 2
+    # and later results are those of a twin that was never refused anything
+    for d in (dual, twin):
+        assert d.add_via_point(*points["place"]) == 2
+        d.move_via_point(vid, right_pose=points["place"][1])
+        d.remove_via_point(1)
+    for a, b in zip(dual.predict(t), twin.predict(t), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_dual_arm_rejects_bad_setups(demos: tuple[Any, Any]) -> None:
