@@ -200,11 +200,10 @@ class SymmetricInverse:
         """The dense part of :meth:`dot_kron`, ``B (kq[q] (x) I_D)``, ``(Q, D, m)``.
 
         With ``m = n D`` and B symmetric, row ``d`` of ``(k (x) I)^T B`` is ``k @ B[d::D]``: one
-        read of ``B`` however many columns ``D``. Only the rows of the points where some ``kq``
-        is nonzero are read (a kernel row truncated to its support, see
-        :func:`ikmp.instant.kernel_support`), in contiguous runs of points.
+        read of ``B`` however many columns ``D`` (all ``d`` in one product, see the code). Only
+        the rows of the points where some ``kq`` is nonzero are read (a kernel row truncated to
+        its support, see :func:`ikmp.instant.kernel_support`), in contiguous runs of points.
         """
-        B = self.B
         Q, n = kq.shape
         nz = np.flatnonzero(kq[0] if Q == 1 else np.any(kq != 0.0, axis=0))
         if nz.size == n:
@@ -217,11 +216,17 @@ class SymmetricInverse:
             runs = [(int(a[0]), int(a[-1]) + 1) for a in np.split(nz, cuts) if a.size]
             if len(runs) > MAX_RUNS:  # scattered support: one pass over every row
                 runs = [(0, n)]
-        out = np.zeros((Q, D, self._m))
+        # Rows a D : b D of the buffer are contiguous over its whole width c: as an array
+        # (b - a, D c) they are one product, one sequential read (the columns past m are read
+        # and dropped: at most slack / m more bytes, against a strided read per dimension,
+        # much slower on short rows).
+        m, c = self._m, self._buf.shape[0]
+        out: FloatArray | None = None
         for a, b in runs:
-            for d in range(D):
-                out[:, d, :] += kq[:, a:b] @ B[a * D + d : b * D : D, :]
-        return out
+            rows = self._buf[a * D : b * D].reshape(b - a, D * c)
+            part = (kq[:, a:b] @ rows).reshape(Q, D, c)[:, :, :m]
+            out = np.array(part) if out is None else np.add(out, part, out=out)
+        return np.zeros((Q, D, m)) if out is None else out
 
     def columns(self, j: int, D: int) -> FloatArray:
         """``W[:, J]`` for block ``J = j*D : (j+1)*D``, shape ``(m, D)`` (rows of B: contiguous)."""
