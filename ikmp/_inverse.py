@@ -193,7 +193,8 @@ class SymmetricInverse:
         if self.rank:
             U = self.U
             KU = np.stack([kq @ U[d::D] for d in range(D)], axis=1)  # (Q, D, r)
-            out += (KU @ self.S) @ U.T
+            Q, r = KU.shape[0], self.rank
+            out += (U @ (self.S @ KU.reshape(Q * D, r).T)).T.reshape(Q, D, -1)
         return out
 
     def dot_kron_B(self, kq: FloatArray, D: int) -> FloatArray:

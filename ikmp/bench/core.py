@@ -21,6 +21,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from .. import datasets
+from .._blas import one_thread
 from .._inverse import SymmetricInverse
 from ..instant import InstantKMP
 from ..kernels import rbf
@@ -184,8 +185,10 @@ def _recorded_passes() -> Iterator[list[tuple[SymmetricInverse, str, Any]]]:
             setattr(SymmetricInverse, name, f)
 
 
+@one_thread()
 def _replay(log: list[tuple[SymmetricInverse, str, Any]]) -> None:
-    """The recorded products again, alone (operands resized to the inverses' current size)."""
+    """The recorded products again, alone (operands resized to the inverses' current size), with
+    the thread count of the updates that made them."""
     for W, name, arg in log:
         if name == "dot_kron_B":
             n = W.size // D_CORE
