@@ -17,6 +17,7 @@ kernel row truncated to zero, see :func:`ikmp.instant.kernel_support`): such upd
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 
@@ -31,6 +32,11 @@ from ._validation import FloatArray
 MAX_RUNS = 8
 
 _versions = itertools.count()
+
+#: Size ``m`` from which :meth:`SymmetricInverse.flush` uses the process's BLAS threads. Measured
+#: on 2 cores (rank 96): m = 750, one thread 4.4 ms against 5.6 ms on two; m = 3000, 43 ms
+#: against 30 ms.
+PARALLEL_FOLD = 2048
 
 #: ``(buffer, m, U's buffer, r, S, version, swaps recorded)``: what :meth:`SymmetricInverse.hold`
 #: returns and :meth:`SymmetricInverse.restore` brings back.
@@ -275,7 +281,9 @@ class SymmetricInverse:
         V = self.U @ self.S
         Up = np.zeros((c, self.rank))
         Up[:m] = self.U
-        with process_threads():  # O(m^2 r), compute-bound
+        # O(m^2 r), compute-bound: on the process's BLAS threads when large enough to gain
+        # (below, waking them costs more than they save, and they spin on after the fold).
+        with process_threads() if m >= PARALLEL_FOLD else contextlib.nullcontext():
             for i in range(0, m, block):
                 rows = self._buf[i : min(i + block, m)]
                 out = blas.dgemm(
