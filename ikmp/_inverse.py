@@ -152,7 +152,9 @@ class SymmetricInverse:
         R, C = self._Ubuf.shape
         if rows <= R and cols <= C:
             return
-        buf = np.empty((max(rows, R, self._buf.shape[0]), max(cols, self.max_rank + cols, 2 * C)))
+        # Columns for the rank a fold is due at (at most 256 more) and geometric growth beyond.
+        width = max(cols, 2 * C, min(self.max_rank, 256) + 16)
+        buf = np.empty((max(rows, R, self._buf.shape[0]), width))
         buf[: self._m, : self._r] = self.U
         self._Ubuf = buf
 
