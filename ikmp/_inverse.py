@@ -111,6 +111,8 @@ class SymmetricInverse:
         #: nest). While any is open nothing folds, ``B`` and ``U`` are written only outside the
         #: blocks they had, and the block swaps of :meth:`delete` are recorded in ``swaps``.
         self.holds = 0
+        #: ``(buffer, U's buffer, m)`` of each open hold, innermost last.
+        self._held: list[tuple[FloatArray, FloatArray, int]] = []
         #: ``(buf, j0, l0, D, m)`` for each swap of blocks ``j0:j0+D`` and ``l0:l0+D`` of
         #: ``buf[:m, :m]`` made while held; :meth:`restore` reverts those since its hold.
         self.swaps: list[tuple[FloatArray, int, int, int, int]] = []
@@ -128,6 +130,7 @@ class SymmetricInverse:
         back (O(1): while held, updates write inside the current ``B`` and ``U`` only by the
         recorded swaps). Holds nest."""
         self.holds += 1
+        self._held.append((self._buf, self._Ubuf, self._m))
         return (self._buf, self._m, self._Ubuf, self._r, self.S, self.version, len(self.swaps))
 
     def restore(self, state: InverseState) -> None:
@@ -139,11 +142,13 @@ class SymmetricInverse:
                 _swap_blocks(buf[:m, :m], slice(j0, j0 + D), slice(l0, l0 + D))
         del self.swaps[n_swaps:]
         self.holds -= 1
+        self._held.pop()
 
     def release(self) -> None:
         """Keep the changes since the last :meth:`hold`; the last release allows folding again
         (the caller folds, see ``KMPBase._release``)."""
         self.holds -= 1
+        self._held.pop()
         if not self.holds:
             self.swaps.clear()
 
@@ -309,9 +314,12 @@ class SymmetricInverse:
         self.version = next(_versions)
         if m2 > self._buf.shape[0]:
             self._buf = padded_square(self.B, m2 + self.slack)
-        elif self.holds and any(sw[0] is self._buf for sw in self.swaps):
-            # A deletion since the hold moved a block into the rows written now: the swap is
-            # undone on the held buffer, so write into a copy.
+        elif self.holds and (
+            any(sw[0] is self._buf for sw in self.swaps)
+            or any(b is self._buf and m < held_m for b, _, held_m in self._held)
+        ):
+            # A deletion since a hold shrank W or swapped blocks of this buffer: the rows written
+            # now are a held state's (or are undone by its swap), so write into a copy.
             self._buf = self._buf.copy()
         uG = u @ Gamma_inv
         self._buf[:m, m:m2] = -uG
@@ -319,6 +327,8 @@ class SymmetricInverse:
         self._buf[m:m2, m:m2] = Gamma_inv
         r = self._r
         coupled = bool(u.any())
+        if any(Ub is self._Ubuf and m < held_m for _, Ub, held_m in self._held):
+            self._Ubuf = self._Ubuf.copy()  # (likewise: the rows written now are a held state's)
         self._reserve(m2, r + D if coupled else r)
         Ub = self._Ubuf
         Ub[m:m2, :r] = 0.0  # the new point's rows of the earlier terms

@@ -363,6 +363,71 @@ def test_nested_snapshot_restores_bit_exactly(name: str) -> None:
     _assert_same(_state(m, q), _state(twin, q))
 
 
+@pytest.mark.parametrize("seed", [6, 7])
+@pytest.mark.parametrize("name", ["KMP", "InstantKMP", "MixtureKMP"])
+def test_random_nested_transactions_equal_a_twin(name: str, seed: int) -> None:
+    """A long random sequence: outer snapshots around 1-4 random changes (adds, appends, drags,
+    removals; folds due inside), then restored or kept at random. A twin makes only the kept
+    changes in the same nesting; both stay bit-identical throughout (predictions at the same
+    queries after every step)."""
+    rng, s, mu, _, ref = _ref(30, 1, 2, seed=seed)
+    kw = dict(kh=2.0, lambda_mean=1.0, lambda_cov=2.0, max_rank=6)
+
+    def make() -> Any:
+        if name == "MixtureKMP":
+            return ikmp.MixtureKMP(ref, n_models=3, **kw)
+        if name == "KMP":
+            return ikmp.KMP(ref, **{k: v for k, v in kw.items() if k != "max_rank"})
+        return ikmp.InstantKMP(ref, **kw)
+
+    m, twin = make(), make()
+    q = np.linspace(-0.5, 5.5, 9)
+    ids: list[int] = []  # live ids, the same in both
+
+    def change(model: Any, op: tuple[Any, ...], live: list[int]) -> None:
+        kind, *args = op
+        if kind == "add":
+            live.append(model.add_via_point(*args))
+        elif kind == "move":
+            model.move_via_point(live[args[0]], args[1])
+        else:
+            model.remove_via_point(live.pop(args[0]))
+
+    def random_op(live: list[int]) -> tuple[Any, ...]:
+        r = rng.uniform()
+        if not live or (r < 0.5 and len(live) < 8):
+            i = int(rng.integers(0, len(s) - 1))
+            at = s[i] if rng.uniform() < 0.5 else 0.5 * (s[i] + s[i + 1])
+            return ("add", at, mu[i] + rng.normal(0.0, 0.3, 2), 1e-9)
+        j = int(rng.integers(0, len(live)))
+        if r < 0.75:
+            return ("move", j, mu[0] + rng.normal(0.0, 0.5, 2))
+        return ("remove", j)
+
+    kept = 0
+    for _ in range(100):
+        snap = m._snapshot()
+        live = list(ids)
+        ops = []
+        for _ in range(int(rng.integers(1, 5))):
+            ops.append(random_op(live))
+            change(m, ops[-1], live)
+        if rng.uniform() < 0.5:
+            m._restore(snap)
+        else:
+            m._release(snap)
+            replay = list(ids)
+            twin_snap = twin._snapshot()  # the same nesting: folds fall due at the same time
+            for op in ops:
+                change(twin, op, replay)
+            twin._release(twin_snap)
+            assert replay == live
+            ids = live
+            kept += 1
+        _assert_same(_state(m, q), _state(twin, q))
+    assert 20 < kept < 80
+
+
 @pytest.mark.parametrize("max_rank", [2, 3])
 def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
     monkeypatch: pytest.MonkeyPatch, max_rank: int
