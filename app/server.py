@@ -37,7 +37,7 @@ import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -428,24 +428,22 @@ class TabApp:
         return s
 
     def error(self, msg: str) -> None:
+        """A red notification: the action was refused, nothing changed."""
         self.errors.append(msg)
-        try:
-            self.status.content = f"**Error:** {msg}"
-            self.client.add_notification(
-                "Not applied", msg, color="red", auto_close_seconds=10.0, with_close_button=True
-            )
-        except Exception:
-            pass
+        self._notify("Not applied", msg, f"**Error:** {msg}", "red")
 
     def notice(self, title: str, msg: str) -> None:
         """A yellow notification: done, but not quite as asked."""
         self.notices.append(msg)
+        self._notify(title, msg, msg, "yellow")
+
+    def _notify(self, title: str, msg: str, status: str, color: Literal["red", "yellow"]) -> None:
         try:
-            self.status.content = msg
+            self.status.content = status
             self.client.add_notification(
-                title, msg, color="yellow", auto_close_seconds=10.0, with_close_button=True
+                title, msg, color=color, auto_close_seconds=10.0, with_close_button=True
             )
-        except Exception:
+        except Exception:  # the tab closed meanwhile: nobody to tell
             pass
 
     def info(self, msg: str) -> None:
