@@ -204,9 +204,9 @@ class SymmetricInverse:
         """``W (kq[q] (x) I_D)`` for every row of kq, as an array ``(Q, D, m)``."""
         out = self.dot_kron_B(kq, D)
         if self.rank:
-            U = self.U
-            KU = np.stack([kq @ U[d::D] for d in range(D)], axis=1)  # (Q, D, r)
-            Q, r = KU.shape[0], self.rank
+            U, Q, r = self.U, kq.shape[0], self.rank
+            # (k (x) I)^T U as (Q, D, r): one product per dimension d with rows d::D of U.
+            KU = np.matmul(kq[None], U.reshape(-1, D, r).transpose(1, 0, 2)).transpose(1, 0, 2)
             out += (U @ (self.S @ KU.reshape(Q * D, r).T)).T.reshape(Q, D, -1)
         return out
 
