@@ -539,8 +539,12 @@ class InstantKMP(KMPBase):
             self._moved = False
 
     # ------------------------------------------------------------------ updates
-    def _kernel_update(self, plan: Plan) -> None:
-        """Bring the kernel cache up to date with ``plan``, in place (a view of a buffer)."""
+    def _kernel_update(self, plan: Plan, k: FloatArray | None = None) -> None:
+        """Bring the kernel cache up to date with ``plan``, in place (a view of a buffer).
+
+        ``k``: the new point's kernel values against the current points when computed already
+        (entry ``plan.slot`` is overwritten with 1).
+        """
         K = self._K
         n = K.shape[0]
         if plan.kind == "delete":
@@ -551,7 +555,8 @@ class InstantKMP(KMPBase):
             self._K = self._Kbuf[:last, :last]
             return
         assert plan.s is not None
-        k = rbf(self._set.s, plan.s[None, :], self.kh)[:, 0]
+        if k is None:
+            k = rbf(self._set.s, plan.s[None, :], self.kh)[:, 0]
         if plan.kind == "replace":
             j = plan.slot
         else:
@@ -600,10 +605,8 @@ class InstantKMP(KMPBase):
                 if plan.kind == "replace":
                     k[j] = 0.0
                 P_new = precisions(plan.sigma[None])
-                max_trace = max(
-                    float(np.einsum("iaa->i", self._set.precision).max(initial=0.0)),
-                    float(np.trace(P_new[0])),
-                )
+                # (np.maximum: a NaN of either side propagates, so no truncation is made)
+                max_trace = float(np.maximum(self._set.max_trace(), np.trace(P_new[0])))
                 for W, lam in mats:
                     G = np.eye(D) + lam * plan.sigma  # k(s, s) = 1
                     kt = kernel_support(k, max_trace, lam)
@@ -633,7 +636,7 @@ class InstantKMP(KMPBase):
             if plan.kind == "delete":
                 k = k_old
         follow = self._follow_products(plan, prepared, supports, J) if qps else None
-        self._kernel_update(plan)
+        self._kernel_update(plan, None if plan.kind == "delete" else k)
         self._set.commit(plan, point, None if plan.kind == "delete" else P_new)
         self._columns.clear()
         mu = self._set.mu.reshape(-1)

@@ -15,6 +15,7 @@ from typing import Literal
 
 import numpy as np
 
+from ._inverse import NotPositiveDefinite, chol_inv
 from ._validation import FloatArray
 from .reference import ReferenceTrajectory
 
@@ -75,6 +76,11 @@ def default_zeta(s: FloatArray) -> float:
 def precisions(sigma: FloatArray) -> FloatArray:
     """``Sigma_i^-1`` for covariances ``(n, D, D)``; all NaN when one is singular to working
     precision (every bound computed from them then fails, and the caller takes the safe path)."""
+    if sigma.shape[0] == 1:  # a desired point's: LAPACK Cholesky (numpy's wrapper costs more)
+        try:
+            return chol_inv(sigma[0], "sigma")[None]
+        except NotPositiveDefinite:
+            return np.full(sigma.shape, np.nan)
     try:
         return np.asarray(np.linalg.inv(sigma), dtype=np.float64)
     except np.linalg.LinAlgError:
@@ -109,6 +115,14 @@ class ActiveSet:
         ]
         self.via: dict[int, ViaPoint] = {}
         self.slot_of: dict[int, int] = {}
+        self._max_trace: float | None = None
+
+    def max_trace(self) -> float:
+        """``max_i trace(Sigma_i^-1)`` over the current points (NaN when a covariance is
+        singular), kept through :meth:`commit` (recomputed only when the largest one goes)."""
+        if self._max_trace is None:
+            self._max_trace = float(np.einsum("iaa->i", self.precision).max(initial=0.0))
+        return self._max_trace
 
     def copy(self) -> ActiveSet:
         """An independent copy (the reference itself is shared: it is read only)."""
@@ -119,6 +133,7 @@ class ActiveSet:
         new.stacks = list(self.stacks)
         new.via = {k: ViaPoint(v.s, v.mu, v.sigma) for k, v in self.via.items()}
         new.slot_of = dict(self.slot_of)
+        new._max_trace = self._max_trace
         return new
 
     @property
@@ -175,6 +190,7 @@ class ActiveSet:
             self.mu[plan.slot] = plan.mu
             self.sigma[plan.slot] = plan.sigma
             P = precisions(plan.sigma[None]) if precision is None else precision
+            self._trace_leaves(plan.slot, P[0])
             self.precision[plan.slot] = P[0]
             if plan.op == "add":
                 self.stacks[plan.slot] += (("via", vid),)
@@ -185,11 +201,13 @@ class ActiveSet:
             self.mu = np.concatenate([self.mu, plan.mu[None]])
             self.sigma = np.concatenate([self.sigma, plan.sigma[None]])
             P = precisions(plan.sigma[None]) if precision is None else precision
+            self._trace_leaves(None, P[0])
             self.precision = np.concatenate([self.precision, P])
             self.stacks.append((("via", vid),))
             self.slot_of[vid] = plan.slot
         elif plan.kind == "delete":
             j, last = plan.slot, self.n - 1
+            self._trace_leaves(j, None)
             if j != last:
                 self.s[j], self.mu[j], self.sigma[j] = self.s[last], self.mu[last], self.sigma[last]
                 self.precision[j] = self.precision[last]
@@ -206,6 +224,17 @@ class ActiveSet:
                 self.stacks[slot] = tuple(e for e in self.stacks[slot] if e != ("via", vid))
             del self.via[vid]
             del self.slot_of[vid]
+
+    def _trace_leaves(self, slot: int | None, new: FloatArray | None) -> None:
+        """Keep :meth:`max_trace` through the precision at ``slot`` (None: appended) becoming
+        ``new`` (None: deleted). NaN propagates; the comparisons are false for it."""
+        m = self._max_trace
+        if m is None:
+            return
+        if slot is not None and not float(np.trace(self.precision[slot])) < m:
+            self._max_trace = None  # the largest (or a NaN) goes: recomputed when asked
+        elif new is not None:
+            self._max_trace = float(np.maximum(m, np.trace(new)))
 
     def move(self, vid: int, mu: FloatArray) -> tuple[int, FloatArray] | None:
         """Change the mean of ``vid``; return ``(slot, mu_new - mu_old)`` if it is active."""

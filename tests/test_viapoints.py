@@ -221,3 +221,39 @@ def test_via_points_property_is_a_copy(name: str) -> None:
     assert_array_equal(after[0], before[0])
     assert_array_equal(after[1], before[1])
     assert_allclose(m.via_points[vid].mu, mu[3] + 0.5)
+
+
+def test_max_precision_trace_kept_through_commits() -> None:
+    """ActiveSet.max_trace (the truncation bound of ikmp.instant.kernel_support) equals a fresh
+    max_i trace(Sigma_i^-1) after every add and remove of a long random sequence: stiff points
+    (the largest trace) come and go, replaced and appended, and a singular covariance makes it
+    NaN until that point goes."""
+    from ikmp.viapoints import ActiveSet, ViaPoint
+
+    rng = np.random.default_rng(11)
+    n = 12
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    ref = ikmp.ReferenceTrajectory(
+        s, rng.standard_normal((n, 2)), np.tile(0.1 * np.eye(2), (n, 1, 1))
+    )
+    act = ActiveSet(ref, zeta=0.02)
+    live: list[int] = []
+    nan_seen = 0
+    for vid in range(400):
+        if live and rng.uniform() < 0.45:
+            act.commit(act.plan_remove(live.pop(int(rng.integers(0, len(live))))))
+        else:
+            at = s[int(rng.integers(0, n))] + (0.0 if rng.uniform() < 0.5 else 0.5 / n)
+            scale = 10.0 ** rng.uniform(-12, 0)
+            sigma = scale * np.eye(2) if rng.uniform() > 0.03 else np.zeros((2, 2))
+            point = ViaPoint(np.atleast_1d(at).astype(float), rng.standard_normal(2), sigma)
+            act.commit(act.plan_add(vid, point), point)
+            live.append(vid)
+        fresh = float(np.einsum("iaa->i", act.precision).max(initial=0.0))
+        got = act.copy().max_trace() if vid % 7 == 0 else act.max_trace()
+        if np.isnan(fresh):
+            nan_seen += 1
+            assert np.isnan(got)
+        else:
+            assert got == fresh
+    assert nan_seen > 0
