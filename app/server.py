@@ -140,11 +140,6 @@ def parse_param(label: str, text: Any, lo: float, hi: float) -> float:
     return v
 
 
-def _read_file(path: Path) -> bytes:
-    """A session file's bytes (a FIFO or a device is refused, the size is capped)."""
-    return S.read_session_file(path)
-
-
 def _prepare_upload(content: bytes, name: str) -> tuple[str, str]:
     """An uploaded demonstration file as the JSON text of a task action, and a note."""
     return S.prepare_upload(content, name, UPLOAD_MAX_BYTES)
@@ -1238,7 +1233,7 @@ class TabApp:
         else:
             raise ValueError(f"no saved session {name!r}")
         try:
-            data = _read_file(path)
+            data = S.read_session_file(path)
         except OSError as exc:
             raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
         self._load_bytes(data, name)
@@ -1306,7 +1301,7 @@ class TabApp:
         f = self.owner.replay_file
         assert f is not None
         try:
-            data = _read_file(f)
+            data = S.read_session_file(f)
         except (OSError, ValueError) as exc:
             why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
             raise ValueError(f"cannot replay {f}: {why}") from None
@@ -1483,7 +1478,7 @@ class DemoServer:
         self.task = task
         self.replay_file = Path(replay_file) if replay_file is not None else None
         if self.replay_file is not None:
-            parse_session(_read_file(self.replay_file))  # fail early on a bad file
+            parse_session(S.read_session_file(self.replay_file))  # fail early on a bad file
         self.sessions_dir = Path(sessions_dir)
         self.meshes = meshes
         self.apps: dict[int, TabApp] = {}

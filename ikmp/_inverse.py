@@ -33,9 +33,9 @@ MAX_RUNS = 8
 
 _versions = itertools.count()
 
-#: Size ``m`` from which :meth:`SymmetricInverse.flush` uses the process's BLAS threads. Measured
-#: on 2 cores (rank 96): m = 750, one thread 4.4 ms against 5.6 ms on two; m = 3000, 43 ms
-#: against 30 ms.
+#: Size ``m`` from which :meth:`SymmetricInverse.flush` uses the process's BLAS threads: on 2
+#: cores, a mixture's local folds (m ~ 750) were faster on one thread and iKMP's at N = 1000
+#: (m = 3000) on two.
 PARALLEL_FOLD = 2048
 
 #: ``(buffer, m, U's buffer, r, S, version, swaps recorded)``: what :meth:`SymmetricInverse.hold`

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -125,6 +125,26 @@ def _extra_steps(residual: float) -> int:
     if residual <= MAX_SOLVE_RESIDUAL or not residual < 0.5:
         return 2
     return min(10, math.ceil(math.log(1e-16) / math.log(residual)) - 1)
+
+
+def all_or_nothing(models: Sequence[Any], change: Callable[[], None]) -> None:
+    """Run ``change`` (of ``models``) all or nothing: on a refusal (``ValueError``) every model is
+    restored from its snapshot exactly as it was, bit for bit (:meth:`KMPBase._snapshot`; a
+    mixture's snapshot is its local models'). Snapshots nest, so ``change`` may run further
+    transactions of the same models."""
+    snaps = [m._snapshot() for m in models]
+    try:
+        change()
+    except ValueError:
+        for m, snap in zip(models, snaps, strict=True):
+            m._restore(snap)
+        raise
+    except BaseException:  # not a refusal (e.g. interrupted): keep what was done
+        for m, snap in zip(models, snaps, strict=True):
+            m._release(snap)
+        raise
+    for m, snap in zip(models, snaps, strict=True):
+        m._release(snap)
 
 
 def _relative(r: FloatArray, b: FloatArray) -> float:
@@ -367,18 +387,8 @@ class KMPBase(OnReference):
         self._update(self._set.plan_add(vid, point), point)
 
     def _transaction(self, change: Callable[[], None]) -> None:
-        """Apply ``change`` all or nothing: a refusal (``ValueError``) restores the model exactly
-        as it was, bit for bit (see :meth:`_snapshot`)."""
-        snap = self._snapshot()
-        try:
-            change()
-        except ValueError:
-            self._restore(snap)
-            raise
-        except BaseException:  # not a refusal (e.g. interrupted): keep what was done
-            self._release(snap)
-            raise
-        self._release(snap)
+        """Apply ``change`` all or nothing (see :func:`all_or_nothing`)."""
+        all_or_nothing((self,), change)
 
     @one_thread()
     def move_via_point(self, vid: int, mu_bar: ArrayLike) -> None:
@@ -425,7 +435,8 @@ class KMPBase(OnReference):
         terms into ``B`` is held off until :meth:`_release`; the kernel cache is recomputed on
         a restore (the same values: the kernel is evaluated elementwise). Snapshots nest: a
         caller's snapshot holds across the transactions of the changes it makes
-        (:meth:`ikmp.pose.DualArmPoseKMP._both_or_neither`).
+        (:func:`all_or_nothing` over several models, e.g. both arms of
+        :class:`ikmp.pose.DualArmPoseKMP`).
         """
         inverses = []
         for W in {id(self._Wm): self._Wm, id(self._Wc): self._Wc}.values():

@@ -232,32 +232,26 @@ class MixtureKMP(OnReference):
                 return exc
             return None
 
-        weights = self._weights
+        snap = self._snapshot()  # (with eq. (17)'s weights, which hold for restored models)
         if not drag:
             self._weights = None
-        snaps = [m._snapshot() for m in self.models]
         try:
             errors = self._map(run, self.models)
         except BaseException:  # not a refusal (e.g. interrupted): keep what each model did
-            for m, snap in zip(self.models, snaps, strict=True):
-                m._release(snap)
+            self._release(snap)
             raise
         failed = [e for e in errors if e is not None]
-        for m, snap in zip(self.models, snaps, strict=True):
-            if failed:
-                m._restore(snap)
-            else:
-                m._release(snap)
         if failed:
-            self._weights = weights  # eq. (17)'s weights hold again for the restored models
+            self._restore(snap)
             raise failed[0]
+        self._release(snap)
 
     def _snapshot(self) -> dict[str, Any]:
         """Every local model's snapshot (:meth:`ikmp.KMP._snapshot`) and the mixture's own
         state: for a caller that changes the mixture and other models all or nothing (nests)."""
         return {
             "models": [m._snapshot() for m in self.models],
-            "own": (copy_points(self._via), self._next_id, self._weights),
+            "own": (dict(self._via), self._next_id, self._weights),  # points are not mutated
         }
 
     def _restore(self, snap: dict[str, Any]) -> None:
@@ -277,7 +271,8 @@ class MixtureKMP(OnReference):
         self._check_id(vid)
         mu = self.models[0]._check_mean(mu_bar)
         self._all_or_nothing(lambda m: m.move_via_point(vid, mu), drag=True)
-        self._via[vid].mu = mu
+        v = self._via[vid]
+        self._via[vid] = ViaPoint(v.s, mu, v.sigma)  # a new point: snapshots share the old
 
     @one_thread()
     def remove_via_point(self, vid: int) -> None:

@@ -88,7 +88,7 @@ from numpy.typing import ArrayLike
 
 from ._validation import FloatArray, as_finite, as_inputs
 from .instant import InstantKMP
-from .kmp import KMP, KMPBase
+from .kmp import KMP, KMPBase, all_or_nothing
 from .mixture import MixtureKMP
 from .reference import ReferenceTrajectory
 from .viapoints import ViaPoint
@@ -1070,23 +1070,8 @@ class DualArmPoseKMP:
         del self._pairs[vid]
 
     def _both_or_neither(self, change: Callable[[], None]) -> None:
-        """Run ``change`` (of both arms' models) all or nothing: on a ``ValueError`` both models
-        are restored from their snapshots exactly as they were (the snapshots nest with each
-        model's own, see :meth:`ikmp.KMP._snapshot`)."""
-        models = (self.right.model, self.left.model)
-        snaps = [m._snapshot() for m in models]
-        try:
-            change()
-        except ValueError:
-            for m, snap in zip(models, snaps, strict=True):
-                m._restore(snap)
-            raise
-        except BaseException:  # not a refusal (e.g. interrupted): keep what was done
-            for m, snap in zip(models, snaps, strict=True):
-                m._release(snap)
-            raise
-        for m, snap in zip(models, snaps, strict=True):
-            m._release(snap)
+        """Run ``change`` of both arms' models all or nothing (:func:`ikmp.kmp.all_or_nothing`)."""
+        all_or_nothing((self.right.model, self.left.model), change)
 
     def _check_id(self, vid: int) -> _Pair:
         if (
