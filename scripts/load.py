@@ -12,7 +12,8 @@ Two modes (both by default), against a :class:`app.server.DemoServer` started in
 * **churn**: ``--churn`` tabs connecting and disconnecting (some before their tab is ready, some
   in the middle of a drag), ``--concurrency`` at a time. Checks: no tab, session or IK cache
   left on the server, no ``TabApp`` / ``Session`` object alive, threads back to the baseline
-  (viser's bounded thread pool aside), RSS growth.
+  (viser's bounded thread pool aside), RSS growth (measured after the same churn once as a
+  warm-up).
 
 Usage: ``python scripts/load.py [--clients 8] [--rate 20] [--duration 60] [--churn 50]
 [--mode drag|churn|both]``. Exit status 0 when every check passes, 1 otherwise.
@@ -368,10 +369,11 @@ def run_churn(srv: Any, n: int, concurrency: int) -> dict[str, Any]:
     from app.server import TabApp
     from app.session import Session
 
-    # warm-up: one full tab (imports, caches, viser's pool threads), then the baseline
-    c, warm = open_tab(srv)
-    c.close()
-    del warm
+    # Warm-up: the same churn once (imports, caches, viser's pool threads, and the allocators'
+    # per-thread arenas, which fill over many concurrent tabs, more so after other work in the
+    # process), then the baseline: the measured cycles must not grow from there.
+    with ThreadPoolExecutor(concurrency) as ex:
+        list(ex.map(lambda i: churn_one(srv, i), range(n)))
     t_end = time.monotonic() + 60
     while srv.apps or any(n.startswith("ikmp-") for n in _own_threads()):
         if time.monotonic() > t_end:
