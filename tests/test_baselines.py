@@ -60,6 +60,36 @@ def test_promp_move_and_remove(demos, ref):
         p.move_via_point(7, mus[0])
 
 
+def test_promp_add_conditions_the_posterior_as_the_prior_on_all_points(demos, ref, monkeypatch):
+    """An add conditions the current posterior once; the result is, bit for bit, the prior
+    conditioned on every point in order (what a move or a removal recomputes)."""
+    p = ProMP(demos, n_weights_per_dim=20)
+    s, mus = _targets(ref)
+    for t, m in zip(s, mus, strict=True):
+        p.add_via_point(t, m, 1e-6)
+    incremental = p.predict(ref.s)
+    p._condition()  # from the prior, over all points
+    again = p.predict(ref.s)
+    for a, b in zip(incremental, again, strict=True):
+        assert_allclose(a, b, rtol=0, atol=0)
+    before = p.predict(ref.s)
+    with pytest.raises(ValueError, match="sigma_bar"):
+        p.add_via_point(s[0], mus[0], np.full((2, 2), np.nan))
+    from movement_primitives.promp import ProMP as MPProMP
+
+    def fails(self, *args, **kw):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(MPProMP, "condition_position", fails)
+    with pytest.raises(ValueError, match="ProMP conditioning failed: Singular matrix"):
+        p.add_via_point(s[0], mus[0], 1e-6)
+    monkeypatch.undo()
+    for a, b in zip(p.predict(ref.s), before, strict=True):
+        assert_allclose(a, b, rtol=0, atol=0)
+    assert set(p.via_points) == {0, 1, 2}
+    assert p.add_via_point(s[0], mus[0], 1e-6) == 3
+
+
 def test_promp_does_not_modify_time_arrays(demos):
     p = ProMP(demos, n_weights_per_dim=10)
     t = np.linspace(0.2, 1.8, 9)

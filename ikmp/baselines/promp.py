@@ -205,13 +205,12 @@ class ProMP:
         """
         point = self._check_point(s_bar, mu_bar, sigma_bar)
         vid = self._next_id
-        self._via[vid] = point
-        try:
-            self._condition()
+        try:  # the current posterior on one more point: one conditioning, as from the prior
+            model = self._conditioned(self._model, point)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            del self._via[vid]
-            self._condition()
             raise ValueError(f"ProMP conditioning failed: {exc}") from None
+        self._via[vid] = point
+        self._model = model
         self._next_id += 1
         return vid
 
@@ -302,16 +301,20 @@ class ProMP:
         return mean, self.alpha * cov
 
     def _condition(self) -> None:
-        """Condition the prior on every desired point, in the order they were added."""
+        """Condition the prior on every desired point, in the order they were added (after a
+        move or a removal: conditioning cannot be undone)."""
         model = self._prior
         for v in self._via.values():
-            t = float(self.phase(v.s, "s_bar")[0])
-            model = model.condition_position(v.mu.copy(), y_cov=v.sigma.copy(), t=t, t_max=1.0)
-            if not (
-                np.all(np.isfinite(model.weight_mean)) and np.all(np.isfinite(model.weight_cov))
-            ):
-                raise ValueError("the conditioned weight distribution is not finite")
+            model = self._conditioned(model, v)
         self._model = model
+
+    def _conditioned(self, model: Any, v: ViaPoint) -> Any:
+        """``model`` conditioned on the desired point ``v`` (``movement_primitives``)."""
+        t = float(self.phase(v.s, "s_bar")[0])
+        model = model.condition_position(v.mu.copy(), y_cov=v.sigma.copy(), t=t, t_max=1.0)
+        if not (np.all(np.isfinite(model.weight_mean)) and np.all(np.isfinite(model.weight_cov))):
+            raise ValueError("the conditioned weight distribution is not finite")
+        return model
 
     def _check_point(
         self, s_bar: ArrayLike, mu_bar: ArrayLike, sigma_bar: ArrayLike | None
