@@ -318,8 +318,20 @@ def kernel_support(k: FloatArray, max_trace: float, lam: float) -> FloatArray:
 #: Bound on the residual a truncated kernel row adds to the inverse (see :func:`kernel_support`).
 TRUNCATION = 1e-13
 
-SLACK_POINTS = 32
-"""Points that can be appended before the inverse's buffer grows (a copy)."""
+#: Most points of room kept in a buffer (see :func:`slack_points`).
+MAX_SLACK_POINTS = 32
+
+
+def slack_points(n: int) -> int:
+    """Points of room kept past ``n`` points in the inverses' and the kernel cache's buffers.
+
+    Every product with an inverse reads its buffer's rows (the symmetric product its whole
+    triangle), so ``s`` points of room make every update read about ``2 s / n`` more; an append
+    past the room copies the buffer (``(n D)^2`` values) once per ``s`` appends. ``s ~ sqrt(n)``
+    balances the two: between 4 and :data:`MAX_SLACK_POINTS`. (A fixed 32 made a mixture's
+    local models of 50 points read buffers 2.7 times the size of their inverses.)
+    """
+    return int(min(MAX_SLACK_POINTS, max(4, math.ceil(math.sqrt(n)))))
 
 
 class InstantKMP(KMPBase):
@@ -465,18 +477,18 @@ class InstantKMP(KMPBase):
         return out[0], out[1]
 
     def _build_inverse(self, lam: float, slack: int = 0) -> SymmetricInverse:
-        # Room for SLACK_POINTS appended points before the buffer has to grow (a copy).
-        D = self.output_dim
-        W = super()._build_inverse(lam, SLACK_POINTS * D)
+        # Room for appended points before the buffer has to grow (a copy).
+        slack = slack_points(self._set.n) * self.output_dim
+        W = super()._build_inverse(lam, slack)
         W.max_rank = self.max_rank
-        W.slack = SLACK_POINTS * D
+        W.slack = slack
         return W
 
     def _kernel_matrix(self) -> FloatArray:
-        # Room for SLACK_POINTS appends, as in the inverses' buffers (made before the inverses:
-        # the copy does not raise the peak memory of a refit).
+        # Room for appends, as in the inverses' buffers (made before the inverses: the copy
+        # does not raise the peak memory of a refit).
         n = self._set.n
-        self._Kbuf = padded_square(super()._kernel_matrix(), n + SLACK_POINTS)
+        self._Kbuf = padded_square(super()._kernel_matrix(), n + slack_points(n))
         return self._Kbuf[:n, :n]
 
     def _refit(self) -> None:
@@ -561,7 +573,7 @@ class InstantKMP(KMPBase):
             j = plan.slot
         else:
             if n + 1 > self._Kbuf.shape[0]:
-                self._Kbuf = padded_square(K, n + 1 + SLACK_POINTS)
+                self._Kbuf = padded_square(K, n + 1 + slack_points(n + 1))
             self._K = K = self._Kbuf[: n + 1, : n + 1]
             j = n
             k = np.append(k, 1.0)
