@@ -486,3 +486,38 @@ def test_followed_query_products_equal_direct_solve_after_every_operation(
     from ikmp.kmp import MAX_FOLLOWS
 
     assert fresh["n"] >= changes // (MAX_FOLLOWS + 1), (fresh, changes)
+
+
+def test_appends_past_the_buffer_room_grow_it_and_stay_exact() -> None:
+    """Appends past the buffers' room (``slack_points``: 4 points for 16) copy the inverses and
+    the kernel cache into larger buffers, several times over; every prediction on the way, and
+    after each removal (deletions of slots of the grown buffers), equals the direct solve."""
+    from ikmp.instant import slack_points
+
+    rng, s, _, _, ref = _problem(16, 1, 2, seed=11)
+    p = Params(kh=0.8, lambda_mean=1.0, lambda_cov=2.0)
+    m = ikmp.InstantKMP(ref, **p.kwargs())  # type: ignore[arg-type]
+    assert slack_points(16) == 4
+
+    def sizes() -> tuple[int, int, int]:
+        return m._Wm._buf.shape[0], m._Wc._buf.shape[0], m._Kbuf.shape[0]  # type: ignore[attr-defined]
+
+    def check(what: str) -> None:
+        act = m.active_set()
+        floor = order_floor(act.s, act.mu, act.sigma, q, p, rng)
+        c = compare(m.predict(q), direct_predict(act.s, act.mu, act.sigma, q, p), floor, 1.0)
+        assert c.ok, f"{what}: {c}"
+
+    q = queries(s, [], rng)
+    seen = {sizes()}
+    ids = []
+    for x in 0.5 * (s[:-1, 0] + s[1:, 0]):  # halfway between reference inputs: appends
+        ids.append(m.add_via_point(x, rng.standard_normal(2), 10.0 ** rng.uniform(-6, -3)))
+        seen.add(sizes())
+        check(f"after {len(ids)} adds")
+    assert m.n_points >= 16 + 12 and len(seen) >= 4  # the buffers grew, several times
+    for k in rng.permutation(len(ids)):
+        m.remove_via_point(ids[k])
+        check("after a removal")
+    assert m.n_points == 16
+    assert m.n_refits == 1  # the build: a grown inverse needed no refit (refinement hides less)
