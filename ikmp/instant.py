@@ -573,7 +573,10 @@ class InstantKMP(KMPBase):
             j = plan.slot
         else:
             if n + 1 > self._Kbuf.shape[0]:
-                self._Kbuf = padded_square(K, n + 1 + slack_points(n + 1))
+                room = slack_points(n + 1)
+                self._Kbuf = padded_square(K, n + 1 + room)
+                for W, _ in self._mats():  # their buffers grow by as much (the set has grown)
+                    W.slack = room * self.output_dim
             self._K = K = self._Kbuf[: n + 1, : n + 1]
             j = n
             k = np.append(k, 1.0)

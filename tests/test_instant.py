@@ -490,8 +490,9 @@ def test_followed_query_products_equal_direct_solve_after_every_operation(
 
 def test_appends_past_the_buffer_room_grow_it_and_stay_exact() -> None:
     """Appends past the buffers' room (``slack_points``: 4 points for 16) copy the inverses and
-    the kernel cache into larger buffers, several times over; every prediction on the way, and
-    after each removal (deletions of slots of the grown buffers), equals the direct solve."""
+    the kernel cache into larger buffers with room for the grown set, several times over; every
+    prediction on the way, and after each removal (deletions of slots of the grown buffers),
+    equals the direct solve."""
     from ikmp.instant import slack_points
 
     rng, s, _, _, ref = _problem(16, 1, 2, seed=11)
@@ -515,7 +516,8 @@ def test_appends_past_the_buffer_room_grow_it_and_stay_exact() -> None:
         ids.append(m.add_via_point(x, rng.standard_normal(2), 10.0 ** rng.uniform(-6, -3)))
         seen.add(sizes())
         check(f"after {len(ids)} adds")
-    assert m.n_points >= 16 + 12 and len(seen) >= 4  # the buffers grew, several times
+    assert m.n_points >= 16 + 12 and len(seen) >= 3  # the buffers grew, twice or more
+    assert all(w == wc == 2 * k for w, wc, k in seen)  # the inverses' room follows the cache's
     for k in rng.permutation(len(ids)):
         m.remove_via_point(ids[k])
         check("after a removal")
