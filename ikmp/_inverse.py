@@ -74,6 +74,22 @@ def _blockdiag(A: FloatArray, B: FloatArray) -> FloatArray:
     return out
 
 
+#: Most points of room kept in a buffer (see :func:`slack_points`).
+MAX_SLACK_POINTS = 32
+
+
+def slack_points(n: int) -> int:
+    """Points of room kept past ``n`` points in an inverse's buffer (and a kernel cache's).
+
+    Every product with an inverse reads its buffer's rows (the symmetric product its whole
+    triangle), so ``s`` points of room make every update read about ``2 s / n`` more; an append
+    past the room copies the buffer (``(n D)^2`` values) once per ``s`` appends. ``s ~ sqrt(n)``
+    balances the two: between 4 and :data:`MAX_SLACK_POINTS`. (A fixed 32 made a mixture's
+    local models of 50 points read buffers 2.7 times the size of their inverses.)
+    """
+    return int(min(MAX_SLACK_POINTS, max(4, math.ceil(math.sqrt(n)))))
+
+
 def padded_square(A: FloatArray, cap: int) -> FloatArray:
     """``A`` (square) copied into the top-left of a zero ``(cap, cap)`` buffer."""
     buf = np.zeros((cap, cap))
@@ -92,17 +108,15 @@ class SymmetricInverse:
         Size of ``W``; ``None`` is the whole buffer.
     max_rank : int
         Rank of the deferred correction at which it is folded into ``B``.
-    slack : int
-        Rows of room added when an append outgrows the buffer.
+
+    An append that outgrows the buffer copies it into one with room for
+    :func:`slack_points` more points.
     """
 
-    def __init__(
-        self, buf: FloatArray, m: int | None = None, max_rank: int = 96, slack: int = 96
-    ) -> None:
+    def __init__(self, buf: FloatArray, m: int | None = None, max_rank: int = 96) -> None:
         self._buf = buf
         self._m = buf.shape[0] if m is None else int(m)
         self.max_rank = max_rank
-        self.slack = slack
         #: ``U = _Ubuf[:m, :r]``; rows and columns past those are scratch.
         self._Ubuf = np.empty((buf.shape[0], 0))
         self._r = 0
@@ -232,7 +246,7 @@ class SymmetricInverse:
                 runs = [(0, n)]
         # Rows a D : b D of the buffer are contiguous over its whole width c: as an array
         # (b - a, D c) they are one product, one sequential read (the columns past m are read
-        # and dropped: at most slack / m more bytes, against a strided read per dimension,
+        # and dropped: at most room / m more bytes, against a strided read per dimension,
         # much slower on short rows).
         m, c = self._m, self._buf.shape[0]
         out: FloatArray | None = None
@@ -278,7 +292,7 @@ class SymmetricInverse:
         Rows ``i:i+b`` of the buffer are C-contiguous over its whole width ``c``, so their
         transpose is a Fortran array BLAS updates in place (``C += U V^T``, no temporary); ``U``
         is padded with zeros to ``c`` rows, so the columns past ``m`` gain exact zeros (at most
-        ``slack / m`` more flops than the ``(m, m)`` block alone, and no temporary of the block's
+        ``room / m`` more flops than the ``(m, m)`` block alone, and no temporary of the block's
         size to write and read again).
         """
         if not self.rank:
@@ -313,7 +327,7 @@ class SymmetricInverse:
         m2 = m + D
         self.version = next(_versions)
         if m2 > self._buf.shape[0]:
-            self._buf = padded_square(self.B, m2 + self.slack)
+            self._buf = padded_square(self.B, m2 + slack_points(m2 // D) * D)
         elif self.holds and (
             any(sw[0] is self._buf for sw in self.swaps)
             or any(b is self._buf and m < held_m for b, _, held_m in self._held)

@@ -52,7 +52,13 @@ import numpy.typing as npt
 from numpy.typing import ArrayLike
 
 from ._blas import one_thread
-from ._inverse import NotPositiveDefinite, SymmetricInverse, chol_inv, padded_square
+from ._inverse import (
+    NotPositiveDefinite,
+    SymmetricInverse,
+    chol_inv,
+    padded_square,
+    slack_points,
+)
 from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
 from .kmp import MAX_FOLLOWS, KMPBase, QueryProducts, log
@@ -318,21 +324,6 @@ def kernel_support(k: FloatArray, max_trace: float, lam: float) -> FloatArray:
 #: Bound on the residual a truncated kernel row adds to the inverse (see :func:`kernel_support`).
 TRUNCATION = 1e-13
 
-#: Most points of room kept in a buffer (see :func:`slack_points`).
-MAX_SLACK_POINTS = 32
-
-
-def slack_points(n: int) -> int:
-    """Points of room kept past ``n`` points in the inverses' and the kernel cache's buffers.
-
-    Every product with an inverse reads its buffer's rows (the symmetric product its whole
-    triangle), so ``s`` points of room make every update read about ``2 s / n`` more; an append
-    past the room copies the buffer (``(n D)^2`` values) once per ``s`` appends. ``s ~ sqrt(n)``
-    balances the two: between 4 and :data:`MAX_SLACK_POINTS`. (A fixed 32 made a mixture's
-    local models of 50 points read buffers 2.7 times the size of their inverses.)
-    """
-    return int(min(MAX_SLACK_POINTS, max(4, math.ceil(math.sqrt(n)))))
-
 
 class InstantKMP(KMPBase):
     """KMP whose adaptations are incremental block-inverse updates (iKMP, Section III).
@@ -478,10 +469,8 @@ class InstantKMP(KMPBase):
 
     def _build_inverse(self, lam: float, slack: int = 0) -> SymmetricInverse:
         # Room for appended points before the buffer has to grow (a copy).
-        slack = slack_points(self._set.n) * self.output_dim
-        W = super()._build_inverse(lam, slack)
+        W = super()._build_inverse(lam, slack_points(self._set.n) * self.output_dim)
         W.max_rank = self.max_rank
-        W.slack = slack
         return W
 
     def _kernel_matrix(self) -> FloatArray:
@@ -573,10 +562,7 @@ class InstantKMP(KMPBase):
             j = plan.slot
         else:
             if n + 1 > self._Kbuf.shape[0]:
-                room = slack_points(n + 1)
-                self._Kbuf = padded_square(K, n + 1 + room)
-                for W, _ in self._mats():  # their buffers grow by as much (the set has grown)
-                    W.slack = room * self.output_dim
+                self._Kbuf = padded_square(K, n + 1 + slack_points(n + 1))  # as the inverses'
             self._K = K = self._Kbuf[: n + 1, : n + 1]
             j = n
             k = np.append(k, 1.0)

@@ -493,7 +493,7 @@ def test_appends_past_the_buffer_room_grow_it_and_stay_exact() -> None:
     the kernel cache into larger buffers with room for the grown set, several times over; every
     prediction on the way, and after each removal (deletions of slots of the grown buffers),
     equals the direct solve."""
-    from ikmp.instant import slack_points
+    from ikmp._inverse import slack_points
 
     rng, s, _, _, ref = _problem(16, 1, 2, seed=11)
     p = Params(kh=0.8, lambda_mean=1.0, lambda_cov=2.0)
@@ -522,4 +522,4 @@ def test_appends_past_the_buffer_room_grow_it_and_stay_exact() -> None:
         m.remove_via_point(ids[k])
         check("after a removal")
     assert m.n_points == 16
-    assert m.n_refits == 1  # the build: a grown inverse needed no refit (refinement hides less)
+    assert m.n_refits == 1  # the build only: a wrongly copied inverse makes the guard refit
