@@ -32,8 +32,9 @@ its columns.
 Drift guard. Every ``check_every`` operations the model measures the relative residual
 ``||(K + lambda Sigma) W v - v|| / ||v||`` of each inverse ``W`` on a random probe ``v``, and every
 update and prediction measures it on its own right-hand sides. When it exceeds
-``max(max_residual_growth * rho_0, residual_floor)``, with ``rho_0`` the residual right after the
-last refit, the inverses are refit by Cholesky. Below that bound refinement converges with rate
+``max(max_residual_growth * rho_0, residual_floor)``, with ``rho_0`` its residual right after its
+last refit, that inverse is refit by Cholesky (the other one, still within its bound, is kept:
+half the cost when the lambdas differ). Below that bound refinement converges with rate
 ~ the residual (a residual past ``kmp.REFINE_MORE`` gets two more steps), so the default floor
 1e-4 leaves an error ~1e-12 relative while sparing ill-conditioned sets (tiny ``sigma_bar``)
 needless O(N^3) refits. A Schur complement (or downdated block) that is not positive definite
@@ -51,7 +52,7 @@ import numpy as np
 import numpy.typing as npt
 from numpy.typing import ArrayLike
 
-from ._blas import one_thread
+from ._blas import one_thread, process_threads
 from ._inverse import (
     NotPositiveDefinite,
     SymmetricInverse,
@@ -61,7 +62,7 @@ from ._inverse import (
 )
 from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
-from .kmp import MAX_FOLLOWS, KMPBase, QueryProducts, log
+from .kmp import MAX_FOLLOWS, KMPBase, QueryProducts, ill_conditioned, log
 from .reference import ReferenceTrajectory
 from .viapoints import Plan, ViaPoint, precisions
 
@@ -457,15 +458,16 @@ class InstantKMP(KMPBase):
     def residuals(self) -> tuple[float, float]:
         """Relative residuals ``||M W v - v|| / ||v||`` of the mean and covariance inverses."""
         rng = np.random.default_rng(self._ops)
-        out: list[float] = []
-        for W, lam in ((self._Wm, self.lambda_mean), (self._Wc, self.lambda_cov)):
-            if out and W is self._Wm:
-                out.append(out[0])
-                continue
-            v = rng.standard_normal(W.size)
-            r = self._matvec(lam, W.dot(v)) - v
-            out.append(float(np.max(np.abs(r)) / np.max(np.abs(v))))
-        return out[0], out[1]
+        rho_m = self._probe(self._Wm, self.lambda_mean, rng)
+        if self._Wc is self._Wm:
+            return rho_m, rho_m
+        return rho_m, self._probe(self._Wc, self.lambda_cov, rng)
+
+    def _probe(self, W: SymmetricInverse, lam: float, rng: np.random.Generator) -> float:
+        """``||M W v - v|| / ||v||`` on a random probe ``v`` (max norms)."""
+        v = rng.standard_normal(W.size)
+        r = self._matvec(lam, W.dot(v)) - v
+        return float(np.max(np.abs(r)) / np.max(np.abs(v)))
 
     def _build_inverse(self, lam: float, slack: int = 0) -> SymmetricInverse:
         # Room for appended points before the buffer has to grow (a copy).
@@ -480,12 +482,35 @@ class InstantKMP(KMPBase):
         self._Kbuf = padded_square(super()._kernel_matrix(), n + slack_points(n))
         return self._Kbuf[:n, :n]
 
-    def _refit(self) -> None:
-        super()._refit()
-        self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
-        self._columns.clear()
-        self._rho0 = self.residuals()
-        self._dirty = self._moved = False
+    def _refit(self, which: tuple[int, ...] = (0, 1)) -> None:
+        """Refit by Cholesky: both inverses, or only those in ``which`` (0 mean, 1 covariance)
+        when the drift guard finds the other one still within its bound (half the cost of a
+        refit when the lambdas differ). One shared inverse is refit whole."""
+        if len(which) == 2 or self._Wc is self._Wm:
+            super()._refit()
+            self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
+            self._columns.clear()
+            self._rho0 = self.residuals()
+            self._dirty = self._moved = False
+            return
+        (w,) = which
+        lam = self.lambda_cov if w else self.lambda_mean
+        with process_threads():  # compute-bound, as super()._refit's factorisations
+            try:
+                W = self._build_inverse(lam)  # the kernel cache is exact: kept
+            except NotPositiveDefinite as exc:
+                raise ill_conditioned(exc) from None
+        rho0 = list(self._rho0)
+        rho0[w] = self._probe(W, lam, np.random.default_rng(self._ops))
+        if w:  # the kept query products were for the old inverse: they lapse
+            self._Wc = W
+        else:
+            self._Wm, self._coef = W, self._mean_solve(W)
+            self._Bmu = W.B @ self._set.mu.reshape(-1)
+            self._columns.clear()
+            self._moved = False
+        self._rho0 = (rho0[0], rho0[1])
+        self.n_refits += 1
 
     def _bounds(self) -> list[float]:
         """Residual bounds of the mean and covariance inverses (see the module docstring)."""
@@ -500,7 +525,7 @@ class InstantKMP(KMPBase):
         if residual <= bound:
             return False
         log.info("iKMP: residual %.3g of %s exceeds %.3g; refitting", residual, what, bound)
-        self._refit()
+        self._refit((which,))
         return True
 
     @one_thread()
@@ -522,7 +547,8 @@ class InstantKMP(KMPBase):
         if self._dirty:
             rho = self.residuals()
             bound = self._bounds()
-            if rho[0] > bound[0] or rho[1] > bound[1]:
+            past = tuple(w for w in (0, 1) if rho[w] > bound[w])
+            if past:
                 log.info(
                     "iKMP drift guard: residuals %.3g/%.3g exceed %.3g/%.3g; refitting",
                     rho[0],
@@ -530,8 +556,9 @@ class InstantKMP(KMPBase):
                     bound[0],
                     bound[1],
                 )
-                self._refit()
-                return
+                self._refit(past)
+                if len(past) == 2 or self._Wc is self._Wm:
+                    return
             self._dirty = False
         if self._moved:
             mu = self._set.mu.reshape(-1)

@@ -147,6 +147,14 @@ def all_or_nothing(models: Sequence[Any], change: Callable[[], None]) -> None:
         m._release(snap)
 
 
+def ill_conditioned(exc: NotPositiveDefinite) -> NotPositiveDefinite:
+    """The error of a refit whose matrix is not positive definite, saying why that happens."""
+    return NotPositiveDefinite(
+        f"{exc}: the desired points make the problem ill-conditioned "
+        "(e.g. conflicting points at the same input with tiny covariance)"
+    )
+
+
 def _relative(r: FloatArray, b: FloatArray) -> float:
     """``max|r| / max|b|`` (0 when both vanish)."""
     scale = float(np.abs(b).max()) if b.size else 0.0
@@ -516,7 +524,12 @@ class KMPBase(OnReference):
         """
         with process_threads():  # compute-bound: the process's BLAS threads
             self._factor()
-        Wm = self._Wm
+        self._coef = self._mean_solve(self._Wm)
+        self.n_refits += 1
+
+    def _mean_solve(self, Wm: SymmetricInverse) -> FloatArray:
+        """The mean coefficients ``(K + lambda_m Sigma)^-1 mu`` through a fresh inverse ``Wm``,
+        refined; raises :class:`NotPositiveDefinite` when they overflow."""
         mu = self._set.mu.reshape(-1)
         with np.errstate(over="ignore", invalid="ignore"):
             coef = self._refine(Wm, self.lambda_mean, mu, Wm.dot(mu))
@@ -525,8 +538,7 @@ class KMPBase(OnReference):
                 "the solve of K + lambda Sigma overflowed (means too large for the covariances): "
                 "rescale the data"
             )
-        self._coef = coef
-        self.n_refits += 1
+        return coef
 
     def _kernel_matrix(self) -> FloatArray:
         """The scalar kernel matrix ``k(s_i, s_j)`` of the active set, ``(n, n)``."""
@@ -543,10 +555,7 @@ class KMPBase(OnReference):
             if self.lambda_cov != self.lambda_mean:
                 self._Wc = self._build_inverse(self.lambda_cov)
         except NotPositiveDefinite as exc:
-            raise NotPositiveDefinite(
-                f"{exc}: the desired points make the problem ill-conditioned "
-                "(e.g. conflicting points at the same input with tiny covariance)"
-            ) from None
+            raise ill_conditioned(exc) from None
 
     # ------------------------------------------------------------------ exact products
     def _matvec(self, lam: float, X: FloatArray, absolute: bool = False) -> FloatArray:

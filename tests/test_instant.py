@@ -166,6 +166,45 @@ def test_guard_refits_when_drift_is_large() -> None:
     assert models["iKMP"].n_refits > 1  # type: ignore[attr-defined]
 
 
+def test_guard_refits_only_the_inverse_past_its_bound() -> None:
+    """With lambda_mean != lambda_cov, an inverse past its bound is refit alone: the other one
+    (and what is kept for it) stays the same object, and every prediction still equals the
+    direct solve. The bounds are set so that the mean inverse is past its own after almost
+    every update (first half), then the covariance one after almost every prediction."""
+    p = Params(kh=2.0, lambda_mean=1.0, lambda_cov=0.5, alpha=1.0)
+    rng, s, mu, sig, ref = _problem(30, 1, 3, seed=21)
+    truth = Eq5Model(s, mu, sig)
+    gen = OpGenerator(s, mu, [truth], rng)
+    m = ikmp.InstantKMP(ref, **p.kwargs(), residual_floor=1e-300, max_residual_growth=1.0)
+    m._rho0 = (m._rho0[0], 1.0)  # the covariance inverse's bound out of reach
+    calls: list[tuple[tuple[int, ...], bool, bool]] = []
+    refit = m._refit
+
+    def spy(which: tuple[int, ...] = (0, 1)) -> None:
+        Wm, Wc, refits = m._Wm, m._Wc, m.n_refits
+        refit(which)
+        assert m.n_refits == refits + 1
+        if which == (0,):  # what is kept for the mean inverse is for the new one
+            np.testing.assert_array_equal(m._Bmu, m._Wm.B @ m._set.mu.reshape(-1))
+            assert not m._columns
+        calls.append((which, m._Wm is Wm, m._Wc is Wc))
+
+    m._refit = spy  # type: ignore[method-assign]
+
+    def check(n_ops: int, extra: list[np.ndarray]) -> list[Checkpoint]:
+        out = check_models({"iKMP": m}, truth, p, rng, n_ops, extra)
+        if n_ops == 150:
+            m._rho0 = (1.0, 1e-300)  # now the mean inverse's bound is out of reach, the other not
+        return out
+
+    log = run_sequence({"iKMP": m}, truth, gen, p, 300, 15, rng, check)
+    _assert_log(log, {"iKMP"})
+    partial = {w: (kept_m, kept_c) for w, kept_m, kept_c in calls if len(w) == 1}
+    assert partial.get((0,)) == (False, True), calls  # the mean inverse alone, refit
+    assert partial.get((1,)) == (True, False), calls  # the covariance inverse alone
+    assert all(not (km or kc) for w, km, kc in calls if len(w) == 2), calls
+
+
 # ----------------------------------------------------------------------------- Schur fallback
 def test_schur_complement_not_pd_falls_back_to_refit(
     caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
