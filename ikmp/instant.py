@@ -34,12 +34,12 @@ Drift guard. Every ``check_every`` operations the model measures the relative re
 update and prediction measures it on its own right-hand sides. When it exceeds
 ``max(max_residual_growth * rho_0, residual_floor)``, with ``rho_0`` its residual right after its
 last refit, that inverse is refit by Cholesky (the other one, still within its bound, is kept:
-half the cost when the lambdas differ). Below that bound refinement converges with rate
-~ the residual (a residual past ``kmp.REFINE_MORE`` gets two more steps), so the default floor
-1e-4 leaves an error ~1e-12 relative while sparing ill-conditioned sets (tiny ``sigma_bar``)
-needless O(N^3) refits. A Schur complement (or downdated block) that is not positive definite
-also falls back to a refit; both events are logged on the ``ikmp`` logger and counted in
-``n_refits``.
+one factorisation instead of two when the lambdas differ). Below that bound refinement converges
+with rate ~ the residual (a residual past ``kmp.REFINE_MORE`` gets two more steps), so the
+default floor 1e-4 leaves an error ~1e-12 relative while sparing ill-conditioned sets (tiny
+``sigma_bar``) needless O(N^3) refits. A Schur complement (or downdated block) that is not
+positive definite also falls back to a refit; both events are logged on the ``ikmp`` logger and
+counted in ``n_refits``.
 """
 
 from __future__ import annotations
@@ -484,14 +484,13 @@ class InstantKMP(KMPBase):
 
     def _refit(self, which: tuple[int, ...] = (0, 1)) -> None:
         """Refit by Cholesky: both inverses, or only those in ``which`` (0 mean, 1 covariance)
-        when the drift guard finds the other one still within its bound (half the cost of a
-        refit when the lambdas differ). One shared inverse is refit whole."""
+        when the drift guard finds the other one still within its bound (one factorisation
+        instead of two when the lambdas differ). One shared inverse is refit whole."""
         if len(which) == 2 or self._Wc is self._Wm:
             super()._refit()
-            self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
-            self._columns.clear()
+            self._mean_inverse_renewed()
             self._rho0 = self.residuals()
-            self._dirty = self._moved = False
+            self._dirty = False
             return
         (w,) = which
         lam = self.lambda_cov if w else self.lambda_mean
@@ -506,11 +505,16 @@ class InstantKMP(KMPBase):
             self._Wc = W
         else:
             self._Wm, self._coef = W, self._mean_solve(W)
-            self._Bmu = W.B @ self._set.mu.reshape(-1)
-            self._columns.clear()
-            self._moved = False
+            self._mean_inverse_renewed()
         self._rho0 = (rho0[0], rho0[1])
         self.n_refits += 1
+
+    def _mean_inverse_renewed(self) -> None:
+        """What is kept for the mean inverse, after a refit made it afresh and solved the
+        current means (so drags have nothing left to re-solve)."""
+        self._Bmu = self._Wm.B @ self._set.mu.reshape(-1)
+        self._columns.clear()
+        self._moved = False
 
     def _bounds(self) -> list[float]:
         """Residual bounds of the mean and covariance inverses (see the module docstring)."""
@@ -556,9 +560,7 @@ class InstantKMP(KMPBase):
                     bound[0],
                     bound[1],
                 )
-                self._refit(past)
-                if len(past) == 2 or self._Wc is self._Wm:
-                    return
+                self._refit(past)  # (a mean refit re-solves from the current means)
             self._dirty = False
         if self._moved:
             mu = self._set.mu.reshape(-1)
@@ -567,11 +569,11 @@ class InstantKMP(KMPBase):
             self._moved = False
 
     # ------------------------------------------------------------------ updates
-    def _kernel_update(self, plan: Plan, k: FloatArray | None = None) -> None:
+    def _kernel_update(self, plan: Plan, k: FloatArray | None) -> None:
         """Bring the kernel cache up to date with ``plan``, in place (a view of a buffer).
 
-        ``k``: the new point's kernel values against the current points when computed already
-        (entry ``plan.slot`` is overwritten with 1).
+        ``k``: the new point's kernel values against the current points (entry ``plan.slot`` is
+        overwritten with 1); None for a deletion.
         """
         K = self._K
         n = K.shape[0]
@@ -582,9 +584,7 @@ class InstantKMP(KMPBase):
                 K[:, [j, last]] = K[:, [last, j]]
             self._K = self._Kbuf[:last, :last]
             return
-        assert plan.s is not None
-        if k is None:
-            k = rbf(self._set.s, plan.s[None, :], self.kh)[:, 0]
+        assert k is not None
         if plan.kind == "replace":
             j = plan.slot
         else:
