@@ -117,6 +117,10 @@ class TrackModel:
     def add(self, s: FloatArray, y: FloatArray) -> int:
         return int(self.model.add_via_point(s, y))
 
+    def add_many(self, S: FloatArray, Y: FloatArray) -> list[int]:
+        """Several points, all or nothing, in one update (``add_via_points``)."""
+        return [int(i) for i in self.model.add_via_points(S, Y)]
+
     def move(self, mid: int, y: FloatArray) -> None:
         self.model.move_via_point(mid, y)
 
@@ -540,6 +544,18 @@ class Session:
         self.mids[vid] = mid
         return vid
 
+    def _add_many(self, track: str, S: FloatArray, Y: FloatArray) -> list[int]:
+        for y in Y:
+            self._check_workspace(track, y)
+        vids = []
+        for i, mid in enumerate(self.models[track].add_many(S, Y)):
+            vid = self.next_vid
+            self.next_vid += 1
+            self.via[vid] = Via(track, S[i].copy(), Y[i].copy())
+            self.mids[vid] = mid
+            vids.append(vid)
+        return vids
+
     def _do_add(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
         track = self._check_track(a.get("track", "main"))
         I, D = self._dims(track)
@@ -598,15 +614,8 @@ class Session:
         t2 = min(t + T.GUIDANCE_DT, t_end)
         p = self.position_at(t)
         p2 = p + T.GUIDANCE_DP * T.GUIDANCE[d]
-        v1 = self._add("main", np.array([t]), p)
-        try:
-            v2 = self._add("main", np.array([t2]), p2)
-        except Exception:
-            self.models["main"].remove(self.mids.pop(v1))
-            del self.via[v1]
-            self.next_vid -= 1
-            raise
-        return Change("model", [v1, v2]), [{"type": "guidance", "direction": d, "at": t}]
+        vids = self._add_many("main", np.array([[t], [t2]]), np.stack([p, p2]))  # all or nothing
+        return Change("model", vids), [{"type": "guidance", "direction": d, "at": t}]
 
     def _do_basket(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
         if self.task.name != "transport":

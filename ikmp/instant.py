@@ -603,7 +603,9 @@ class InstantKMP(KMPBase):
             mats.append((self._Wc, self.lambda_cov))
         return mats
 
-    def _update(self, plan: Plan, point: ViaPoint | None) -> None:
+    def _update(self, plan: Plan, point: ViaPoint | None, solve: bool = True) -> None:
+        """``solve=False``: update the inverses only, leaving the mean coefficients to
+        :meth:`_resolve` after the last of several updates (:meth:`_add_many`)."""
         if plan.kind == "none":
             self._set.commit(plan, point)
             self._tick()
@@ -612,7 +614,31 @@ class InstantKMP(KMPBase):
         j, J = plan.slot, slice(plan.slot * D, (plan.slot + 1) * D)
         mats = self._mats()
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite results: checked below
-            self._incremental(plan, point, D, j, J, mats)
+            self._incremental(plan, point, D, j, J, mats, solve)
+
+    def _add_many(self, ids: list[int], points: list[ViaPoint]) -> None:
+        """Several desired points in turn (eq. 5 for each), the inverses updated by eqs. (12)
+        and (15) for each and the mean coefficients solved for once, after the last."""
+        if len(points) == 1:
+            self._add(ids[0], points[0])
+            return
+        for i, (vid, point) in enumerate(zip(ids, points, strict=True)):
+            self._update(self._set.plan_add(vid, point), point, solve=False)
+            if i < len(points) - 1:
+                self._tick()  # (the last point's operation is counted by _resolve's checks)
+        self._resolve()
+
+    def _resolve(self) -> None:
+        """The mean coefficients ``(K + lambda_m Sigma)^-1 mu`` from the updated inverse (its
+        dense part's product ``B mu`` is kept through the updates), refined; then the checks of
+        an update."""
+        mu = self._set.mu.reshape(-1)
+        Wm = self._Wm
+        x = self._Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
+        with np.errstate(over="ignore", invalid="ignore"):  # non-finite results: checked
+            self._coef = self._refine(Wm, self.lambda_mean, mu, x)
+            self._mres = None
+            self._finish_update(removal=False)
 
     def _incremental(
         self,
@@ -622,6 +648,7 @@ class InstantKMP(KMPBase):
         j: int,
         J: slice,
         mats: list[tuple[SymmetricInverse, float]],
+        solve: bool = True,
     ) -> None:
         try:  # everything that can fail, before any state changes
             prepared: list[tuple[FloatArray, FloatArray]] = []
@@ -694,6 +721,28 @@ class InstantKMP(KMPBase):
             mu_new = mu[len(mu_old) :]
             Bmu = np.concatenate([Bmu - uG @ mu_new, prepared[0][1] @ mu_new - uG.T @ mu_old])
         self._Bmu = Bmu
+        Wc = self._Wc
+        followed = []
+        for qp in qps:
+            if plan.kind == "delete":
+                followed.append(deleted_products(qp, k, j, Wc, follow))
+                continue
+            assert plan.s is not None and plan.sigma is not None
+            G = np.eye(D) + self.lambda_cov * plan.sigma
+            kq_new = rbf(qp.Sq, plan.s[None, :], self.kh)[:, 0]
+            Gamma_inv = prepared[-1][1] if plan.kind == "append" else prepared[-1][1][D:, D:]
+            coupled = follow
+            if plan.kind == "replace":  # eq. (12) at slot j, then eq. (15) into it
+                assert follow is not None
+                qp = deleted_products(qp, k_old, j, Wc, follow[:3], keep_slot=True)
+                coupled = (supports[-1], *follow[3:])
+            slot = j if plan.kind == "replace" else None
+            followed.append(appended_products(qp, k, kq_new, Gamma_inv, G, Wc, coupled, slot))
+        self._qps = followed
+        self._dirty = True
+        if not solve:
+            self._mres = None  # (the coefficients are solved for after the last update)
+            return
         if plan.kind == "append":
             # Block elimination of eq. (15) on the previous (refined) solution: y for the new
             # point, the old coefficients corrected by u y. Its error is that of u, ~ the
@@ -723,32 +772,17 @@ class InstantKMP(KMPBase):
         else:  # carried through one more update, or computed afresh from the kernel cache
             follows = self._mres[4] + 1 if known is not None and self._mres is not None else 0
             self._mres = (self._coef, Wm.version, *self._stopped, follows)
-        Wc = self._Wc
-        followed = []
-        for qp in qps:
-            if plan.kind == "delete":
-                followed.append(deleted_products(qp, k, j, Wc, follow))
-                continue
-            assert plan.s is not None and plan.sigma is not None
-            G = np.eye(D) + self.lambda_cov * plan.sigma
-            kq_new = rbf(qp.Sq, plan.s[None, :], self.kh)[:, 0]
-            Gamma_inv = prepared[-1][1] if plan.kind == "append" else prepared[-1][1][D:, D:]
-            coupled = follow
-            if plan.kind == "replace":  # eq. (12) at slot j, then eq. (15) into it
-                assert follow is not None
-                qp = deleted_products(qp, k_old, j, Wc, follow[:3], keep_slot=True)
-                coupled = (supports[-1], *follow[3:])
-            slot = j if plan.kind == "replace" else None
-            followed.append(appended_products(qp, k, kq_new, Gamma_inv, G, Wc, coupled, slot))
-        self._qps = followed
-        self._dirty = True
+        self._finish_update(removal=point is None)
+
+    def _finish_update(self, removal: bool) -> None:
+        """The checks after the mean coefficients were solved for an update (or several)."""
         # A refusal below leaves the model changed: the caller's transaction restores it.
         if not (np.isfinite(self._coef).all() and math.isfinite(self._residual)):
             log.warning("iKMP incremental update is not finite (overflow); refitting")
             self._refit()
         elif not self._check(self._residual, 0, "the updated mean solve"):
             self._tick()
-        self._check_conditioning(removal=point is None)
+        self._check_conditioning(removal=removal)
 
     def _moved_back(self) -> None:
         """A refused :meth:`_update_mean` changed nothing: nothing to re-solve."""

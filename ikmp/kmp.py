@@ -21,10 +21,17 @@ from scipy.linalg import lapack
 
 from ._blas import one_thread, process_threads
 from ._inverse import NotPositiveDefinite, SymmetricInverse
-from ._validation import FloatArray, as_inputs, as_spd, as_vector, kmp_hyperparameters, positive
+from ._validation import (
+    FloatArray,
+    as_inputs,
+    as_spd,
+    as_vector,
+    kmp_hyperparameters,
+    positive,
+)
 from .kernels import rbf
 from .reference import OnReference, ReferenceTrajectory
-from .viapoints import ActiveSet, Plan, ViaPoint, copy_points, default_zeta
+from .viapoints import ActiveSet, Plan, ViaPoint, check_points, copy_points, default_zeta
 
 log = logging.getLogger("ikmp")
 
@@ -391,8 +398,51 @@ class KMPBase(OnReference):
         self._next_id += 1
         return vid
 
+    @one_thread()
+    def add_via_points(
+        self, s_bars: ArrayLike, mu_bars: ArrayLike, sigma_bars: ArrayLike | None = None
+    ) -> list[int]:
+        """Add several desired points at once: the paper's update for a task's desired points.
+
+        The same as :meth:`add_via_point` for each point in turn (eq. 5 applies to each against
+        the points before it, so a later point may replace an earlier one), all or nothing, with
+        the mean coefficients ``alpha`` of eq. (1) solved for once, after the last point (the batch
+        model refits once; iKMP updates its inverses point by point, eqs. 12 and 15).
+
+        Parameters
+        ----------
+        s_bars : (k, I) inputs ((k,) when I == 1).
+        mu_bars : (k, D) desired means.
+        sigma_bars : (k, D, D) covariances, one (D, D) covariance for all, or a scalar ``c`` for
+            ``c I``; default ``1e-9 I``.
+
+        Returns
+        -------
+        list of int
+            The points' ids, in order.
+        """
+        points = self._check_points(s_bars, mu_bars, sigma_bars)
+        ids = list(range(self._next_id, self._next_id + len(points)))
+        self._transaction(lambda: self._add_many(ids, points))
+        self._next_id += len(points)
+        return ids
+
+    def _check_points(
+        self, s_bars: ArrayLike, mu_bars: ArrayLike, sigma_bars: ArrayLike | None
+    ) -> list[ViaPoint]:
+        return check_points(
+            self._check_point, self.input_dim, self.output_dim, s_bars, mu_bars, sigma_bars
+        )
+
     def _add(self, vid: int, point: ViaPoint) -> None:
         self._update(self._set.plan_add(vid, point), point)
+
+    def _add_many(self, ids: list[int], points: list[ViaPoint]) -> None:
+        """Desired points ``points`` under ids ``ids``, in turn; the batch model refits once."""
+        for vid, point in zip(ids, points, strict=True):
+            self._set.commit(self._set.plan_add(vid, point), point)
+        self._refit()
+        self._check_conditioning()
 
     def _transaction(self, change: Callable[[], None]) -> None:
         """Apply ``change`` all or nothing (see :func:`all_or_nothing`)."""

@@ -216,6 +216,19 @@ class MixtureKMP(OnReference):
         self._next_id += 1
         return vid
 
+    @one_thread()
+    def add_via_points(
+        self, s_bars: ArrayLike, mu_bars: ArrayLike, sigma_bars: ArrayLike | None = None
+    ) -> list[int]:
+        """Add several desired points to every local model at once; see
+        :meth:`ikmp.KMP.add_via_points` (each local model solves once, after the last)."""
+        points = self.models[0]._check_points(s_bars, mu_bars, sigma_bars)
+        ids = list(range(self._next_id, self._next_id + len(points)))
+        self._all_or_nothing(lambda m: m._add_many(ids, [p.copy() for p in points]))
+        self._via.update(zip(ids, points, strict=True))
+        self._next_id += len(points)
+        return ids
+
     def _add(self, vid: int, point: ViaPoint) -> None:
         self._all_or_nothing(lambda m: m._add(vid, point.copy()))
         self._via[vid] = point

@@ -784,6 +784,30 @@ class PoseKMP:
         mu = self._tangent(pose_bar)
         return self.model.add_via_point(s, mu, sigma_bar)
 
+    def add_via_points(
+        self, s_bars: ArrayLike, pose_bars: ArrayLike, sigma_bars: ArrayLike | None = None
+    ) -> list[int]:
+        """Add several desired poses at once (one solve after the last, see
+        :meth:`ikmp.KMP.add_via_points`).
+
+        Parameters
+        ----------
+        s_bars : (k, I) inputs ((k,) for time).
+        pose_bars : (k, 7) desired poses.
+        sigma_bars : (k, 6, 6) chart covariances, one (6, 6) for all, or a scalar ``c``.
+        """
+        S = self.canonical_inputs(s_bars, "s_bars")
+        P = _pose_array(pose_bars, "pose_bars")
+        if P.shape != (S.shape[0], 7):
+            raise ValueError(
+                f"pose_bars must have shape ({S.shape[0]}, 7) for {S.shape[0]} input(s), got "
+                f"{P.shape}"
+            )
+        if self.input_q_ref is not None:
+            _check_within(self.input_q_ref, S[:, 3:], "s_bars", _INPUT_REF)
+        self.chart.check(P[:, 3:], "pose_bars")
+        return self.model.add_via_points(S, self.chart.to_tangent(P), sigma_bars)
+
     def move_via_point(self, vid: int, pose_bar: ArrayLike) -> None:
         """Change only the desired pose (7,) of point ``vid``."""
         self.model.move_via_point(vid, self._tangent(pose_bar))

@@ -10,13 +10,15 @@ is *committed*; a model that fails leaves the set as it was.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._inverse import NotPositiveDefinite, chol_inv
-from ._validation import FloatArray
+from ._validation import FloatArray, as_finite, as_inputs
 from .reference import ReferenceTrajectory
 
 
@@ -31,6 +33,49 @@ class ViaPoint:
     def copy(self) -> ViaPoint:
         """An independent copy (the arrays copied)."""
         return ViaPoint(self.s.copy(), self.mu.copy(), self.sigma.copy())
+
+
+def check_points(
+    check_point: Callable[[FloatArray, FloatArray, Any], ViaPoint],
+    input_dim: int,
+    output_dim: int,
+    s_bars: ArrayLike,
+    mu_bars: ArrayLike,
+    sigma_bars: ArrayLike | None,
+) -> list[ViaPoint]:
+    """Several desired points ``(k, I)``, ``(k, D)`` and ``(k, D, D)`` (or one covariance for
+    all, or a scalar), each checked by a model's ``check_point(s, mu, sigma)``; the errors name
+    the point (``mu_bars[2] ...``)."""
+    S = as_inputs(s_bars, "s_bars", input_dim)
+    k, D = S.shape[0], output_dim
+    M = as_finite(mu_bars, "mu_bars")
+    if M.shape != (k, D) and not (k == 1 and M.shape == (D,)):
+        raise ValueError(f"mu_bars must have shape ({k}, {D}) for {k} input(s), got {M.shape}")
+    M = M.reshape(k, D)
+    try:
+        stacked = sigma_bars is not None and np.ndim(sigma_bars) == 3
+    except ValueError:  # ragged: the point's own check names the problem
+        stacked = False
+    if stacked and sigma_bars is not None:
+        sig = as_finite(sigma_bars, "sigma_bars")
+        if sig.shape[0] != k:
+            raise ValueError(
+                f"sigma_bars must have shape ({k}, {D}, {D}) for {k} input(s), got {sig.shape}"
+            )
+        sigmas: list[Any] = list(sig)
+    else:
+        sigmas = [sigma_bars] * k
+    points = []
+    for i in range(k):
+        try:
+            points.append(check_point(S[i], M[i], sigmas[i]))
+        except ValueError as exc:
+            msg = str(exc)
+            for name, each in (("s_bar", True), ("mu_bar", True), ("sigma_bar", stacked)):
+                if msg.startswith(name + " "):
+                    msg = (f"{name}s[{i}]" if each else f"{name}s") + msg[len(name) :]
+            raise ValueError(msg) from None
+    return points
 
 
 def copy_points(points: dict[int, ViaPoint]) -> dict[int, ViaPoint]:

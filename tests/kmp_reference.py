@@ -370,11 +370,7 @@ class OpGenerator:
         n_live = len(self.live)
         u = self.rng.random()
         if n_live == 0 or (n_live < self.max_live and u < 0.45):
-            s, where = self._new_point()
-            i = int(np.argmin(np.sum((self.s - s[None]) ** 2, axis=1)))
-            D = self.mu.shape[1]
-            mu = self.mu[i] + 0.3 * self.extent * self.rng.standard_normal(D)
-            op = Op("add", self.next_key, s, mu, self._sigma(D), where)
+            op = self.next_add()
         else:
             keys = list(self.live)
             key = keys[int(self.rng.integers(len(keys)))]
@@ -386,6 +382,14 @@ class OpGenerator:
             else:
                 op = Op("remove", key)
         return op
+
+    def next_add(self) -> Op:
+        """An "add" operation (a new desired point near the reference, or outside it)."""
+        s, where = self._new_point()
+        i = int(np.argmin(np.sum((self.s - s[None]) ** 2, axis=1)))
+        D = self.mu.shape[1]
+        mu = self.mu[i] + 0.3 * self.extent * self.rng.standard_normal(D)
+        return Op("add", self.next_key, s, mu, self._sigma(D), where)
 
     def commit(self, op: Op) -> None:
         """Apply ``op`` to the eq. (5) models and the generator's own state."""
@@ -410,6 +414,16 @@ class OpGenerator:
             self.live[op.key] = (self.live[op.key][0], op.mu.copy())
         else:
             del self.live[op.key]
+
+
+def apply_batch(model: object, ops: list[Op], ids: dict[int, int]) -> None:
+    """Apply several "add" ops as one ``add_via_points`` call (stacked covariances)."""
+    S = np.stack([op.s for op in ops])  # type: ignore[misc]
+    M = np.stack([op.mu for op in ops])  # type: ignore[misc]
+    C = np.stack([op.sigma for op in ops])  # type: ignore[misc]
+    got = model.add_via_points(S, M, C)  # type: ignore[attr-defined]
+    assert got == sorted(got) and len(set(got)) == len(ops), got
+    ids.update(zip((op.key for op in ops), got, strict=True))
 
 
 def apply_op(model: object, op: Op, ids: dict[int, int]) -> None:
@@ -574,16 +588,38 @@ def run_sequence(
     check_every: int,
     rng: np.random.Generator,
     check: object = None,
+    p_batch: float = 0.0,
 ) -> list[Checkpoint]:
     """Apply ``n_ops`` random operations to every model; compare every ``check_every`` and at
-    the end. ``check(n_ops)`` (optional) returns further checkpoints (e.g. for a mixture)."""
+    the end. ``check(n_ops)`` (optional) returns further checkpoints (e.g. for a mixture).
+
+    ``p_batch``: the probability that an operation is a batch of 2-4 additions applied by one
+    ``add_via_points`` call (drawn one after another against the eq. (5) models, so a later
+    point of a batch may replace an earlier one: counted as ``batch:<kind>`` in ``gen.counts``).
+    """
     ids: dict[str, dict[int, int]] = {name: {} for name in models}
     log: list[Checkpoint] = []
     for i in range(1, n_ops + 1):
-        op = gen.next()
-        for name, m in models.items():
-            apply_op(m, op, ids[name])
-        gen.commit(op)
+        if p_batch and rng.random() < p_batch:
+            batch: list[Op] = []
+            for _ in range(int(rng.integers(2, 5))):
+                if len(gen.live) >= gen.max_live:
+                    break
+                op = gen.next_add()
+                before = dict(gen.counts)
+                gen.commit(op)
+                for kind, c in list(gen.counts.items()):
+                    if c > before.get(kind, 0) and ":" not in kind and kind != "hidden":
+                        gen.counts["batch:" + kind] = gen.counts.get("batch:" + kind, 0) + 1
+                batch.append(op)
+            if batch:
+                for name, m in models.items():
+                    apply_batch(m, batch, ids[name])
+        else:
+            op = gen.next()
+            for name, m in models.items():
+                apply_op(m, op, ids[name])
+            gen.commit(op)
         if i % check_every == 0 or i == n_ops:
             extra = [v[0] for v in gen.live.values()]
             if check is None:

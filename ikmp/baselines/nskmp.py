@@ -155,6 +155,18 @@ class NullSpaceKMP(OnReference):
         self._next_id += 1
         return vid
 
+    def add_via_points(
+        self, s_bars: ArrayLike, mu_bars: ArrayLike, sigma_bars: ArrayLike | None = None
+    ) -> list[int]:
+        """Add several desired points and re-optimise once; arguments as
+        :meth:`ikmp.KMP.add_via_points`. Returns their ids; on a ``ValueError`` (as for
+        :meth:`add_via_point`) the model is unchanged."""
+        points = self._primary._check_points(s_bars, mu_bars, sigma_bars)
+        ids = list(range(self._next_id, self._next_id + len(points)))
+        self._commit({**self._via, **dict(zip(ids, points, strict=True))})
+        self._next_id += len(points)
+        return ids
+
     def move_via_point(self, vid: int, mu_bar: ArrayLike) -> None:
         """Change the desired mean of ``vid`` and re-optimise (warm-started); on a
         ``ValueError`` (as for :meth:`add_via_point`) the model is unchanged."""

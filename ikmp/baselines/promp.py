@@ -33,7 +33,7 @@ from ..datasets import Demos
 from ..datasets._demos import validate_demos
 from ..kmp import DEFAULT_SIGMA_BAR
 from ..reference import ReferenceTrajectory
-from ..viapoints import ViaPoint, copy_points
+from ..viapoints import ViaPoint, check_points, copy_points
 
 
 def _promp_class() -> Any:
@@ -213,6 +213,25 @@ class ProMP:
         self._model = model
         self._next_id += 1
         return vid
+
+    def add_via_points(
+        self, s_bars: ArrayLike, mu_bars: ArrayLike, sigma_bars: ArrayLike | None = None
+    ) -> list[int]:
+        """Condition on several desired points in turn (one conditioning each, as
+        :meth:`add_via_point`), all or nothing; arguments as :meth:`ikmp.KMP.add_via_points`.
+        Returns their ids."""
+        points = check_points(self._check_point, 1, self.output_dim, s_bars, mu_bars, sigma_bars)
+        model = self._model
+        try:
+            for point in points:
+                model = self._conditioned(model, point)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise ValueError(f"ProMP conditioning failed: {exc}") from None
+        ids = list(range(self._next_id, self._next_id + len(points)))
+        self._via.update(zip(ids, points, strict=True))
+        self._model = model
+        self._next_id += len(points)
+        return ids
 
     def move_via_point(self, vid: int, mu_bar: ArrayLike) -> None:
         """Change the desired mean of point ``vid`` and recondition."""

@@ -3,8 +3,10 @@
 For each method and repetition a fresh model is built (not timed), then:
 
 * **update**: the desired points of one event are added (writing: the three points, obstacle:
-  the two points of one guidance event, transport: the three points), the total time of the
-  ``add_via_point`` calls, as the paper's "update time";
+  the two points of one guidance event, transport: the three points) by one ``add_via_points``
+  call: the paper's "update time", which for KMP and iKMP ends with one computation of
+  ``alpha = (K + lambda_m Sigma)^-1 mu`` after the event's points (ProMP conditions on each
+  point in turn, NS-KMP optimises once);
 * **move**: one desired point's mean moved by 2 % of the trajectory scale (a drag), and back;
 * **predict 1**: ``predict`` (mean and covariance) at one query, the paper's "prediction time";
 * **predict N**: ``predict`` over the N reference inputs (the whole adapted trajectory).
@@ -259,8 +261,10 @@ def _time_once(method: str, st: Setting, samples: dict[str, list[float]]) -> Any
     model = make_model(method, st)
     ids = []
     for ev in st.events:
+        S = np.stack([s for s, _ in ev])
+        M = np.stack([mu for _, mu in ev])
         with stopwatch() as sw:
-            got = [model.add_via_point(s, mu, SIGMA_BAR) for s, mu in ev]
+            got = model.add_via_points(S, M, SIGMA_BAR)
         samples["update"].append(sw.elapsed)
         ids.extend(got)
     mu0 = st.points[0][1]
