@@ -5,6 +5,7 @@ Each check raises a ``ValueError`` whose message names the offending argument an
 
 from __future__ import annotations
 
+import math
 from numbers import Real
 from typing import Any
 
@@ -54,7 +55,7 @@ def as_finite(x: ArrayLike, name: str) -> FloatArray:
         a = np.array(raw, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as exc:
         raise ValueError(f"{name} must be numeric, got {type(x).__name__}: {exc}") from None
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name} contains NaN or inf")
     return a
 
@@ -62,6 +63,8 @@ def as_finite(x: ArrayLike, name: str) -> FloatArray:
 def positive(value: Any, name: str) -> float:
     """Return ``value`` as a float, rejecting anything that is not a finite real number > 0
     (booleans, strings, complex numbers and arrays included)."""
+    if type(value) is float and math.isfinite(value) and value > 0.0:  # the common case
+        return value
     if (
         isinstance(value, (bool, np.bool_, str, bytes))
         or np.iscomplexobj(value)

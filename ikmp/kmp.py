@@ -360,7 +360,9 @@ class KMPBase(OnReference):
         D = self.output_dim
         if sigma_bar is None:
             sigma = DEFAULT_SIGMA_BAR * np.eye(D)
-        elif isinstance(sigma_bar, (str, bytes)) or _ndim(sigma_bar) == 0:
+        elif (
+            type(sigma_bar) is float or isinstance(sigma_bar, (str, bytes)) or _ndim(sigma_bar) == 0
+        ):
             sigma = positive(sigma_bar, "sigma_bar") * np.eye(D)
         else:
             sigma = as_spd(sigma_bar, "sigma_bar", D)
@@ -368,7 +370,7 @@ class KMPBase(OnReference):
 
     def _check_mean(self, mu_bar: ArrayLike) -> FloatArray:
         mu = as_vector(mu_bar, "mu_bar", self.output_dim)
-        if np.max(np.abs(mu)) > MAX_MEAN:
+        if np.abs(mu).max() > MAX_MEAN:
             raise ValueError(
                 f"mu_bar values must be at most {MAX_MEAN:g} in magnitude (float64 products of "
                 "such means overflow): rescale the data"
