@@ -64,7 +64,7 @@ from ._validation import FloatArray, as_count, positive
 from .kernels import rbf
 from .kmp import MAX_FOLLOWS, KMPBase, QueryProducts, ill_conditioned, log
 from .reference import ReferenceTrajectory
-from .viapoints import Plan, ViaPoint, precisions
+from .viapoints import Plan, ViaPoint
 
 
 def _kron_T(k: FloatArray, X: FloatArray, D: int) -> FloatArray:
@@ -653,15 +653,14 @@ class InstantKMP(KMPBase):
         try:  # everything that can fail, before any state changes
             prepared: list[tuple[FloatArray, FloatArray]] = []
             supports: list[FloatArray] = []
-            P_new: FloatArray | None = None
             if plan.kind != "delete":
                 assert plan.s is not None and plan.sigma is not None
                 k = rbf(self._set.s, plan.s[None, :], self.kh)[:, 0]
                 if plan.kind == "replace":
                     k[j] = 0.0
-                P_new = precisions(plan.sigma[None])
+                assert plan.precision is not None
                 # (np.maximum: a NaN of either side propagates, so no truncation is made)
-                max_trace = float(np.maximum(self._set.max_trace(), np.trace(P_new[0])))
+                max_trace = float(np.maximum(self._set.max_trace(), np.trace(plan.precision)))
                 for W, lam in mats:
                     G = np.eye(D) + lam * plan.sigma  # k(s, s) = 1
                     kt = kernel_support(k, max_trace, lam)
@@ -692,7 +691,7 @@ class InstantKMP(KMPBase):
                 k = k_old
         follow = self._follow_products(plan, prepared, supports, J) if qps else None
         self._kernel_update(plan, None if plan.kind == "delete" else k)
-        self._set.commit(plan, point, None if plan.kind == "delete" else P_new)
+        self._set.commit(plan, point)
         self._columns.clear()
         mu = self._set.mu.reshape(-1)
         Wm = self._Wm

@@ -358,15 +358,17 @@ class KMPBase(OnReference):
             raise ValueError(f"s_bar must be a single input, got {s.shape[0]}")
         mu = self._check_mean(mu_bar)
         D = self.output_dim
-        if sigma_bar is None:
-            sigma = DEFAULT_SIGMA_BAR * np.eye(D)
-        elif (
-            type(sigma_bar) is float or isinstance(sigma_bar, (str, bytes)) or _ndim(sigma_bar) == 0
+        if (
+            sigma_bar is None
+            or type(sigma_bar) is float
+            or isinstance(sigma_bar, (str, bytes))
+            or _ndim(sigma_bar) == 0
         ):
-            sigma = positive(sigma_bar, "sigma_bar") * np.eye(D)
-        else:
-            sigma = as_spd(sigma_bar, "sigma_bar", D)
-        return ViaPoint(s[0], mu, sigma)
+            c = DEFAULT_SIGMA_BAR if sigma_bar is None else positive(sigma_bar, "sigma_bar")
+            # c I and its inverse (c^-1 I: exact where finite; else left to ViaPoint.inverse)
+            P = np.eye(D) / c if 1.0 / c < math.inf else None
+            return ViaPoint(s[0], mu, c * np.eye(D), P)
+        return ViaPoint(s[0], mu, as_spd(sigma_bar, "sigma_bar", D))
 
     def _check_mean(self, mu_bar: ArrayLike) -> FloatArray:
         mu = as_vector(mu_bar, "mu_bar", self.output_dim)

@@ -285,7 +285,7 @@ class MixtureKMP(OnReference):
         mu = self.models[0]._check_mean(mu_bar)
         self._all_or_nothing(lambda m: m.move_via_point(vid, mu), drag=True)
         v = self._via[vid]
-        self._via[vid] = ViaPoint(v.s, mu, v.sigma)  # a new point: snapshots share the old
+        self._via[vid] = ViaPoint(v.s, mu, v.sigma, v.precision)  # new: snapshots share the old
 
     @one_thread()
     def remove_via_point(self, vid: int) -> None:

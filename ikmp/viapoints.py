@@ -11,7 +11,7 @@ is *committed*; a model that fails leaves the set as it was.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -24,15 +24,28 @@ from .reference import ReferenceTrajectory
 
 @dataclass
 class ViaPoint:
-    """A desired point ``(s_bar, mu_bar, Sigma_bar)``: input (I,), mean (D,), covariance (D, D)."""
+    """A desired point ``(s_bar, mu_bar, Sigma_bar)``: input (I,), mean (D,), covariance (D, D).
+
+    ``precision``: ``Sigma_bar^-1`` once known (kept with the point so that the local models of a
+    mixture, and a removal restoring it, do not invert it again).
+    """
 
     s: FloatArray
     mu: FloatArray
     sigma: FloatArray
+    precision: FloatArray | None = field(default=None, repr=False, compare=False)
 
     def copy(self) -> ViaPoint:
         """An independent copy (the arrays copied)."""
-        return ViaPoint(self.s.copy(), self.mu.copy(), self.sigma.copy())
+        P = None if self.precision is None else self.precision.copy()
+        return ViaPoint(self.s.copy(), self.mu.copy(), self.sigma.copy(), P)
+
+    def inverse(self) -> FloatArray:
+        """``Sigma_bar^-1`` (all NaN when singular to working precision, see :func:`precisions`),
+        computed once."""
+        if self.precision is None:
+            self.precision = precisions(self.sigma[None])[0]
+        return self.precision
 
 
 def check_points(
@@ -99,6 +112,8 @@ class Plan:
     sigma: FloatArray | None = None
     vid: int = -1
     op: Literal["add", "remove"] = "add"
+    #: ``sigma^-1`` (for "replace" and "append").
+    precision: FloatArray | None = None
 
 
 def default_zeta(s: FloatArray) -> float:
@@ -153,6 +168,7 @@ class ActiveSet:
         self.mu = np.array(ref.mu)
         self.sigma = np.array(ref.sigma)
         self.precision = precisions(self.sigma)
+        self.ref_precision = self.precision.copy()  # (read only: a removal restores from it)
         # Stack entries: ("ref", index into ref) or ("via", id). Each stack is an immutable tuple
         # (replaced, never modified), so a copy of the set is a shallow copy of this list.
         self.stacks: list[tuple[tuple[str, int], ...]] = [
@@ -175,8 +191,9 @@ class ActiveSet:
         new.ref, new.zeta = self.ref, self.zeta
         new.s, new.mu, new.sigma = self.s.copy(), self.mu.copy(), self.sigma.copy()
         new.precision = self.precision.copy()
+        new.ref_precision = self.ref_precision
         new.stacks = list(self.stacks)
-        new.via = {k: ViaPoint(v.s, v.mu, v.sigma) for k, v in self.via.items()}
+        new.via = {k: ViaPoint(v.s, v.mu, v.sigma, v.precision) for k, v in self.via.items()}
         new.slot_of = dict(self.slot_of)
         new._max_trace = self._max_trace
         return new
@@ -190,12 +207,15 @@ class ActiveSet:
         """Whether desired point ``vid`` is on top of its slot (in the active set)."""
         return self.stacks[self.slot_of[vid]][-1] == ("via", vid)
 
-    def _content(self, entry: tuple[str, int]) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def _content(
+        self, entry: tuple[str, int]
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(s, mu, sigma, sigma^-1)`` of a stack entry."""
         kind, i = entry
         if kind == "ref":
-            return self.ref.s[i], self.ref.mu[i], self.ref.sigma[i]
+            return self.ref.s[i], self.ref.mu[i], self.ref.sigma[i], self.ref_precision[i]
         v = self.via[i]
-        return v.s, v.mu, v.sigma
+        return v.s, v.mu, v.sigma, v.inverse()
 
     def plan_add(self, vid: int, point: ViaPoint) -> Plan:
         """Eq. (5): replace the nearest current point when closer than zeta, else append."""
@@ -204,8 +224,10 @@ class ActiveSet:
         if d2.size:
             r = int(np.argmin(d2))
             if np.sqrt(d2[r]) < self.zeta:
-                return Plan("replace", r, point.s, point.mu, point.sigma, vid, "add")
-        return Plan("append", self.n, point.s, point.mu, point.sigma, vid, "add")
+                return Plan(
+                    "replace", r, point.s, point.mu, point.sigma, vid, "add", point.inverse()
+                )
+        return Plan("append", self.n, point.s, point.mu, point.sigma, vid, "add", point.inverse())
 
     def plan_remove(self, vid: int) -> Plan:
         """Undo desired point ``vid``: restore what it replaced, or drop its slot."""
@@ -214,17 +236,12 @@ class ActiveSet:
         if stack[-1] != ("via", vid):
             return Plan("none", slot, vid=vid, op="remove")
         if len(stack) > 1:
-            s, mu, sigma = self._content(stack[-2])
-            return Plan("replace", slot, s, mu, sigma, vid, "remove")
+            s, mu, sigma, P = self._content(stack[-2])
+            return Plan("replace", slot, s, mu, sigma, vid, "remove", P)
         return Plan("delete", slot, vid=vid, op="remove")
 
-    def commit(
-        self, plan: Plan, point: ViaPoint | None = None, precision: FloatArray | None = None
-    ) -> None:
-        """Apply a plan made by :meth:`plan_add` (with its ``point``) or :meth:`plan_remove`.
-
-        ``precision``: ``precisions(plan.sigma[None])`` when the caller has it already.
-        """
+    def commit(self, plan: Plan, point: ViaPoint | None = None) -> None:
+        """Apply a plan made by :meth:`plan_add` (with its ``point``) or :meth:`plan_remove`."""
         vid = plan.vid
         if plan.op == "add":
             assert point is not None
@@ -234,9 +251,9 @@ class ActiveSet:
             self.s[plan.slot] = plan.s
             self.mu[plan.slot] = plan.mu
             self.sigma[plan.slot] = plan.sigma
-            P = precisions(plan.sigma[None]) if precision is None else precision
-            self._trace_leaves(plan.slot, P[0])
-            self.precision[plan.slot] = P[0]
+            assert plan.precision is not None
+            self._trace_leaves(plan.slot, plan.precision)
+            self.precision[plan.slot] = plan.precision
             if plan.op == "add":
                 self.stacks[plan.slot] += (("via", vid),)
                 self.slot_of[vid] = plan.slot
@@ -245,9 +262,9 @@ class ActiveSet:
             self.s = np.concatenate([self.s, plan.s[None]])
             self.mu = np.concatenate([self.mu, plan.mu[None]])
             self.sigma = np.concatenate([self.sigma, plan.sigma[None]])
-            P = precisions(plan.sigma[None]) if precision is None else precision
-            self._trace_leaves(None, P[0])
-            self.precision = np.concatenate([self.precision, P])
+            assert plan.precision is not None
+            self._trace_leaves(None, plan.precision)
+            self.precision = np.concatenate([self.precision, plan.precision[None]])
             self.stacks.append((("via", vid),))
             self.slot_of[vid] = plan.slot
         elif plan.kind == "delete":
