@@ -138,7 +138,9 @@ def _run_core(a: argparse.Namespace, progress: bool) -> tuple[dict, str]:
 
 
 def _run_task(name: str, a: argparse.Namespace, progress: bool) -> tuple[dict, str]:
-    repeats = a.repeats or (1 if a.quick else 7)
+    # 15: at 7 the ratios between methods of sub-millisecond updates varied by +-20% from run to
+    # run on 2 cores (the writing figure 2.4-4.0 in five runs; 2.65-3.04 at 21 repeats).
+    repeats = a.repeats or (1 if a.quick else 15)
     if name == "writing":
         letters = tuple(getattr(a, "letters", None) or ("A", "G"))
         runs = [("writing", tasks.writing_settings(letters))]
