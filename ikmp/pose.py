@@ -785,7 +785,11 @@ class PoseKMP:
         return self.model.add_via_point(s, mu, sigma_bar)
 
     def add_via_points(
-        self, s_bars: ArrayLike, pose_bars: ArrayLike, sigma_bars: ArrayLike | None = None
+        self,
+        s_bars: ArrayLike,
+        pose_bars: ArrayLike,
+        sigma_bars: ArrayLike | None = None,
+        names: tuple[str, str, str] = ("s_bars", "pose_bars", "sigma_bars"),
     ) -> list[int]:
         """Add several desired poses at once (one solve after the last, see
         :meth:`ikmp.KMP.add_via_points`).
@@ -795,18 +799,23 @@ class PoseKMP:
         s_bars : (k, I) inputs ((k,) for time).
         pose_bars : (k, 7) desired poses.
         sigma_bars : (k, 6, 6) chart covariances, one (6, 6) for all, or a scalar ``c``.
+        names : the arguments' names in error messages.
         """
-        S = self.canonical_inputs(s_bars, "s_bars")
-        P = _pose_array(pose_bars, "pose_bars")
-        if P.shape != (S.shape[0], 7):
-            raise ValueError(
-                f"pose_bars must have shape ({S.shape[0]}, 7) for {S.shape[0]} input(s), got "
-                f"{P.shape}"
-            )
+        S = self.canonical_inputs(s_bars, names[0])
+        P = _pose_array(pose_bars, names[1])
+        k = S.shape[0]
+        if P.shape != (k, 7):
+            raise ValueError(f"{names[1]} must have shape ({k}, 7) for {k} input(s), got {P.shape}")
         if self.input_q_ref is not None:
-            _check_within(self.input_q_ref, S[:, 3:], "s_bars", _INPUT_REF)
-        self.chart.check(P[:, 3:], "pose_bars")
-        return self.model.add_via_points(S, self.chart.to_tangent(P), sigma_bars)
+            _check_within(self.input_q_ref, S[:, 3:], names[0], _INPUT_REF)
+        self.chart.check(P[:, 3:], names[1])
+        try:
+            return self.model.add_via_points(S, self.chart.to_tangent(P), sigma_bars)
+        except ValueError as exc:
+            msg = str(exc)
+            if not msg.startswith("sigma_bars") or names[2] == "sigma_bars":
+                raise
+            raise ValueError(names[2] + msg[len("sigma_bars") :]) from None
 
     def move_via_point(self, vid: int, pose_bar: ArrayLike) -> None:
         """Change only the desired pose (7,) of point ``vid``."""
@@ -1046,6 +1055,35 @@ class DualArmPoseKMP:
         self._pairs[vid] = _Pair(rid, lid, R)
         self._next_id += 1
         return vid
+
+    def add_via_points(
+        self,
+        ts: ArrayLike,
+        right_poses: ArrayLike,
+        left_poses: ArrayLike,
+        sigma_right: ArrayLike | None = None,
+        sigma_left: ArrayLike | None = None,
+    ) -> list[int]:
+        """Several points of :meth:`add_via_point` at once: times ``ts`` (k,), poses (k, 7) of
+        each arm, covariances as in :meth:`PoseKMP.add_via_points`; each arm solves once, after
+        its last point. Returns the ids; on a ``ValueError`` nothing changes, bit for bit (both
+        arms' models are restored together, :meth:`_both_or_neither`)."""
+        R = _pose_array(right_poses, "right_poses")
+        got: list[list[int]] = []
+
+        def change() -> None:
+            names_r = ("ts", "right_poses", "sigma_right")
+            got.append(self.right.add_via_points(ts, R, sigma_right, names_r))
+            names_l = ("right_poses", "left_poses", "sigma_left")
+            got.append(self.left.add_via_points(R, left_poses, sigma_left, names_l))
+
+        self._both_or_neither(change)
+        ids = []
+        for rid, lid, pose in zip(*got, R, strict=True):
+            self._pairs[self._next_id] = _Pair(rid, lid, pose.copy())
+            ids.append(self._next_id)
+            self._next_id += 1
+        return ids
 
     def move_via_point(
         self, vid: int, right_pose: ArrayLike | None = None, left_pose: ArrayLike | None = None

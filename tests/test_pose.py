@@ -999,3 +999,43 @@ def test_dual_arm_rejects_bad_setups(demos: tuple[Any, Any]) -> None:
         P.DualArmPoseKMP.from_transport(fake)
     with pytest.raises(ValueError, match="basket must be"):
         P.transport_desired_points(flipped, "middle")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("model", ["instant", "mixture"])
+def test_dual_arm_batch_equals_one_at_a_time(demos: tuple[Any, Any], model: str) -> None:
+    """``add_via_points`` of both arms: the same model as the points one at a time; a refusal
+    by either arm (the left arm's after the right arm took its points) changes nothing."""
+    flipped, _ = demos
+    one = P.DualArmPoseKMP.from_transport(flipped, n_points=60, model=model)
+    batch = P.DualArmPoseKMP.from_transport(flipped, n_points=60, model=model)
+    pts = P.transport_desired_points(flipped)
+    ts = np.array([pts[k][0] for k in ("start", "pick", "place")])
+    R = np.stack([pts[k][1] for k in ("start", "pick", "place")])
+    L = np.stack([pts[k][2] for k in ("start", "pick", "place")])
+    want = [one.add_via_point(t, r, lp) for t, r, lp in zip(ts, R, L, strict=True)]
+    t = np.linspace(0.0, 20.0, 21)
+    before = batch.predict(t)
+    counters = (batch._next_id, batch.right.model._next_id, batch.left.model._next_id)
+    zero_q = L.copy()
+    zero_q[1, 3:] = 0.0
+    for args, match in [
+        ((ts, R, L[:2]), r"left_poses must have shape \(3, 7\)"),
+        ((ts, R, zero_q), r"left_poses \(quaternion part\) has a zero"),
+        ((ts, R, L, None, -np.eye(6)), "sigma_left is not positive"),
+        ((ts, R, L, np.ones((3, 6, 6))), r"sigma_right\[0\] is not positive"),
+        ((ts[:2], R, L), r"right_poses must have shape \(2, 7\)"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            batch.add_via_points(*args)
+        for a, b in zip(batch.predict(t), before, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert (batch._next_id, batch.right.model._next_id, batch.left.model._next_id) == counters
+        assert not batch.via_points
+    assert batch.add_via_points(ts, R, L) == want
+    for a, b in zip(batch.predict(t), one.predict(t), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    for d in (one, batch):
+        d.move_via_point(want[1], left_pose=L[2])
+        d.remove_via_point(want[0])
+    for a, b in zip(batch.predict(t), one.predict(t), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
