@@ -617,20 +617,45 @@ BAD_IDS = (-1, 10**6, True, False, "0", 0.0, None, 1.5, np.int64(10**6), [0])
 
 @st.composite
 def operations(draw: st.DrawFn, ref: ReferenceTrajectory) -> list[tuple[str, Any]]:
-    """1-8 operations: add (any point), move / remove (an earlier add, by its position), an
-    unknown id, a query (valid or not)."""
+    """1-8 operations: add (any point), add several (``add_via_points``: 2-3 points as a list or
+    stacked, one covariance for all or one each), move / remove (an earlier add, by its
+    position), an unknown id, a query (valid or not)."""
     ops: list[tuple[str, Any]] = []
     vias: list[np.ndarray] = []
     n_adds = 0
+    D = ref.output_dim
+
+    def good(s: Any) -> bool:
+        return isinstance(s, np.ndarray) and s.dtype == float and s.shape == (ref.input_dim,)
+
     for _ in range(draw(st.integers(1, 8))):
-        kind = draw(st.sampled_from(["add", "add", "add", "move", "remove", "bad_id", "predict"]))
+        kind = draw(
+            st.sampled_from(
+                ["add", "add", "add", "add_many", "move", "remove", "bad_id", "predict"]
+            )
+        )
         if kind == "add":
             s = point_input(draw, ref, vias)
-            if isinstance(s, np.ndarray) and s.dtype == float and s.shape == (ref.input_dim,):
+            if good(s):
                 vias.append(s)
-            D = ref.output_dim
             ops.append(("add", (s, point_mean(draw, D), point_sigma(draw, D))))
             n_adds += 1
+        elif kind == "add_many":
+            k = draw(st.integers(2, 3))
+            S, M = [], []
+            for _ in range(k):
+                s = point_input(draw, ref, vias)
+                if good(s):
+                    vias.append(s)
+                S.append(s)
+                M.append(point_mean(draw, D))
+            sig: Any = point_sigma(draw, D)
+            if draw(st.booleans()):  # one covariance each (a list: possibly ragged, hostile)
+                sig = [point_sigma(draw, D) for _ in range(k)]
+            if draw(st.booleans()) and all(good(s) for s in S):
+                S = np.stack(S)
+            ops.append(("add_many", (S, M, sig)))
+            n_adds += k
         elif kind in ("move", "remove") and n_adds:
             which = draw(st.integers(0, n_adds - 1))
             arg = point_mean(draw, ref.output_dim) if kind == "move" else None
@@ -718,6 +743,23 @@ def run_operations(
                         quiet(partial(eq5.add, vid, pt.s, pt.mu, pt.sigma))
                     except Ambiguous:
                         eq5 = None
+        elif kind == "add_many":
+            names = ("s_bars", "mu_bars", "sigma_bars", "K", "Schur", "overflow")
+            rejected, res = outcome(names, model.add_via_points, *arg)
+            k = len(arg[1])
+            if rejected:
+                added.extend([None] * k)
+            else:
+                assert len(res) == k and res == sorted(res), res
+                added.extend(res)
+                live.extend(res)
+                for vid in res:
+                    if eq5 is not None:
+                        pt = model.via_points[vid]
+                        try:
+                            quiet(partial(eq5.add, vid, pt.s, pt.mu, pt.sigma))
+                        except Ambiguous:
+                            eq5 = None
         elif kind in ("move", "remove"):
             which, mu = arg
             vid = added[which] if which < len(added) else None
