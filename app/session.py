@@ -124,6 +124,10 @@ class TrackModel:
     def move(self, mid: int, y: FloatArray) -> None:
         self.model.move_via_point(mid, y)
 
+    def remove_many(self, mids: list[int]) -> None:
+        """Several points, all or nothing, in one update (``remove_via_points``)."""
+        self.model.remove_via_points(mids)
+
     def remove(self, mid: int) -> None:
         self.model.remove_via_point(mid)
 
@@ -591,10 +595,13 @@ class Session:
         return Change("model", [vid]), [{"type": "remove", "vid": vid}]
 
     def _do_clear(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
-        for vid in sorted(self.via, reverse=True):
-            v = self.via[vid]
-            self.models[v.track].remove(self.mids[vid])
-            del self.via[vid], self.mids[vid]
+        by_track: dict[str, list[int]] = {}
+        for vid in sorted(self.via, reverse=True):  # last added first, as one by one
+            by_track.setdefault(self.via[vid].track, []).append(vid)
+        for track, vids in by_track.items():  # one update per track (remove_via_points)
+            self.models[track].remove_many([self.mids[v] for v in vids])
+            for vid in vids:
+                del self.via[vid], self.mids[vid]
         self.perturbation = np.zeros(3)
         return Change("model"), [{"type": "clear"}]
 

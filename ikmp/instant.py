@@ -622,23 +622,39 @@ class InstantKMP(KMPBase):
         if len(points) == 1:
             self._add(ids[0], points[0])
             return
-        for i, (vid, point) in enumerate(zip(ids, points, strict=True)):
+        for vid, point in zip(ids, points, strict=True):
             self._update(self._set.plan_add(vid, point), point, solve=False)
-            if i < len(points) - 1:
-                self._tick()  # (the last point's operation is counted by _resolve's checks)
-        self._resolve()
+        self._resolve(removal=False)
+        for _ in range(len(points) - 1):  # (counted once the coefficients are current again)
+            self._tick()
 
-    def _resolve(self) -> None:
+    def _remove_many(self, ids: list[int]) -> None:
+        """Several desired points removed in turn (eq. 12, or the replacement restoring what
+        each replaced), the mean coefficients solved for once, after the last."""
+        if len(ids) == 1:
+            self._remove(ids[0])
+            return
+        for vid in ids:
+            plan = self._set.plan_remove(vid)
+            if plan.kind == "none":  # a hidden point: only the stacks change
+                self._set.commit(plan)
+            else:
+                self._update(plan, None, solve=False)
+        self._resolve(removal=True)
+        for _ in range(len(ids) - 1):  # (counted once the coefficients are current again)
+            self._tick()
+
+    def _resolve(self, removal: bool) -> None:
         """The mean coefficients ``(K + lambda_m Sigma)^-1 mu`` from the updated inverse (its
         dense part's product ``B mu`` is kept through the updates), refined; then the checks of
-        an update."""
+        an update (``removal``: of one that removed points)."""
         mu = self._set.mu.reshape(-1)
         Wm = self._Wm
         x = self._Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite results: checked
             self._coef = self._refine(Wm, self.lambda_mean, mu, x)
             self._mres = None
-            self._finish_update(removal=False)
+            self._finish_update(removal)
 
     def _incremental(
         self,

@@ -31,7 +31,15 @@ from ._validation import (
 )
 from .kernels import rbf
 from .reference import OnReference, ReferenceTrajectory
-from .viapoints import ActiveSet, Plan, ViaPoint, check_points, copy_points, default_zeta
+from .viapoints import (
+    ActiveSet,
+    Plan,
+    ViaPoint,
+    check_ids,
+    check_points,
+    copy_points,
+    default_zeta,
+)
 
 log = logging.getLogger("ikmp")
 
@@ -479,6 +487,22 @@ class KMPBase(OnReference):
 
     def _remove(self, vid: int) -> None:
         self._update(self._set.plan_remove(vid), None)
+
+    @one_thread()
+    def remove_via_points(self, vids: Sequence[int]) -> None:
+        """Remove several desired points at once: the same as :meth:`remove_via_point` for each
+        in turn (each restores what it replaced), all or nothing, with ``alpha`` solved for once
+        after the last (the batch model refits once). An empty sequence changes nothing."""
+        ids = check_ids(vids, self._check_id)
+        if ids:
+            self._transaction(lambda: self._remove_many(ids))
+
+    def _remove_many(self, ids: list[int]) -> None:
+        """Desired points ``ids`` removed in turn; the batch model refits once."""
+        for vid in ids:
+            self._set.commit(self._set.plan_remove(vid))
+        self._refit()
+        self._check_conditioning(removal=True)
 
     def _check_id(self, vid: int) -> None:
         if (

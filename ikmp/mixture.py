@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Literal, TypeVar
 
@@ -14,7 +14,7 @@ from ._validation import FloatArray, as_inputs, positive
 from .instant import InstantKMP
 from .kmp import KMP, KMPBase
 from .reference import OnReference, ReferenceTrajectory
-from .viapoints import ViaPoint, copy_points, default_zeta
+from .viapoints import ViaPoint, check_ids, copy_points, default_zeta
 
 T = TypeVar("T")
 
@@ -293,6 +293,17 @@ class MixtureKMP(OnReference):
         self._check_id(vid)
         self._all_or_nothing(lambda m: m._remove(vid))
         del self._via[vid]
+
+    @one_thread()
+    def remove_via_points(self, vids: Sequence[int]) -> None:
+        """Remove several desired points from every local model at once; see
+        :meth:`ikmp.KMP.remove_via_points`."""
+        ids = check_ids(vids, self._check_id)
+        if not ids:
+            return
+        self._all_or_nothing(lambda m: m._remove_many(ids))
+        for vid in ids:
+            del self._via[vid]
 
     def _check_id(self, vid: int) -> None:
         if (

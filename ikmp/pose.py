@@ -91,7 +91,7 @@ from .instant import InstantKMP
 from .kmp import KMP, KMPBase, all_or_nothing
 from .mixture import MixtureKMP
 from .reference import ReferenceTrajectory
-from .viapoints import ViaPoint
+from .viapoints import ViaPoint, check_ids
 
 __all__ = [
     "MAX_CHART_ANGLE",
@@ -825,6 +825,10 @@ class PoseKMP:
         """Remove point ``vid``."""
         self.model.remove_via_point(vid)
 
+    def remove_via_points(self, vids: Sequence[int]) -> None:
+        """Remove several points at once (see :meth:`ikmp.KMP.remove_via_points`)."""
+        self.model.remove_via_points(vids)
+
     # ------------------------------------------------------------------ prediction
     def predict(
         self, s: ArrayLike, frame: Literal["chart", "local"] = "chart"
@@ -1130,6 +1134,21 @@ class DualArmPoseKMP:
 
         self._both_or_neither(change)
         del self._pairs[vid]
+
+    def remove_via_points(self, vids: Sequence[int]) -> None:
+        """Remove several points from both arms at once (each arm solving once), or, on a
+        ``ValueError``, from neither."""
+        ids = check_ids(vids, self._check_id)
+        pairs = [self._pairs[v] for v in ids]
+
+        def change() -> None:
+            self.right.remove_via_points([p.right_id for p in pairs])
+            self.left.remove_via_points([p.left_id for p in pairs])
+
+        if ids:
+            self._both_or_neither(change)
+        for vid in ids:
+            del self._pairs[vid]
 
     def _both_or_neither(self, change: Callable[[], None]) -> None:
         """Run ``change`` of both arms' models all or nothing (:func:`ikmp.kmp.all_or_nothing`)."""

@@ -91,6 +91,21 @@ def check_points(
     return points
 
 
+def check_ids(vids: Any, check_id: Callable[[Any], object]) -> list[int]:
+    """Distinct known desired-point ids, in order, each checked by a model's ``check_id``."""
+    if isinstance(vids, (str, bytes, dict)) or not hasattr(vids, "__iter__"):
+        raise ValueError(f"vids must be a sequence of via-point ids, got {vids!r}")
+    out = list(vids)
+    for vid in out:
+        check_id(vid)
+    seen: set[int] = set()
+    for vid in out:
+        if vid in seen:
+            raise ValueError(f"via-point id {vid!r} is given twice")
+        seen.add(vid)
+    return [int(v) for v in out]
+
+
 def copy_points(points: dict[int, ViaPoint]) -> dict[int, ViaPoint]:
     """Independent copies of desired points by id (what ``via_points`` properties return)."""
     return {k: v.copy() for k, v in points.items()}

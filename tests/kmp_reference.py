@@ -589,6 +589,7 @@ def run_sequence(
     rng: np.random.Generator,
     check: object = None,
     p_batch: float = 0.0,
+    p_batch_remove: float = 0.0,
 ) -> list[Checkpoint]:
     """Apply ``n_ops`` random operations to every model; compare every ``check_every`` and at
     the end. ``check(n_ops)`` (optional) returns further checkpoints (e.g. for a mixture).
@@ -596,11 +597,23 @@ def run_sequence(
     ``p_batch``: the probability that an operation is a batch of 2-4 additions applied by one
     ``add_via_points`` call (drawn one after another against the eq. (5) models, so a later
     point of a batch may replace an earlier one: counted as ``batch:<kind>`` in ``gen.counts``).
+    ``p_batch_remove``: likewise for 2-3 removals by one ``remove_via_points`` call (in a random
+    order; ``batchrm:<kind>``).
     """
     ids: dict[str, dict[int, int]] = {name: {} for name in models}
     log: list[Checkpoint] = []
     for i in range(1, n_ops + 1):
-        if p_batch and rng.random() < p_batch:
+        if p_batch_remove and len(gen.live) >= 2 and rng.random() < p_batch_remove:
+            keys = [int(x) for x in rng.permutation(list(gen.live))[: int(rng.integers(2, 4))]]
+            for key in keys:
+                before = dict(gen.counts)
+                gen.commit(Op("remove", key))
+                for kind, c in list(gen.counts.items()):
+                    if c > before.get(kind, 0) and ":" not in kind:
+                        gen.counts["batchrm:" + kind] = gen.counts.get("batchrm:" + kind, 0) + 1
+            for name, m in models.items():
+                m.remove_via_points([ids[name].pop(key) for key in keys])  # type: ignore[attr-defined]
+        elif p_batch and rng.random() < p_batch:
             batch: list[Op] = []
             for _ in range(int(rng.integers(2, 5))):
                 if len(gen.live) >= gen.max_live:

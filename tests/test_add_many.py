@@ -38,13 +38,16 @@ def test_batches_equal_direct_solve(input_dim: int, output_dim: int) -> None:
     truth = Eq5Model(s, mu, sig)
     gen = OpGenerator(s, mu, [truth], rng)
     models = {"iKMP": ikmp.InstantKMP(ref, **P.kwargs()), "KMP": ikmp.KMP(ref, **P.kwargs())}
-    log = run_sequence(models, truth, gen, P, 400, 40, rng, p_batch=0.35)
+    log = run_sequence(models, truth, gen, P, 400, 40, rng, p_batch=0.3, p_batch_remove=0.2)
     bad = [f"op {c.n_ops} {c.name}: {c.comparison}" for c in log if not c.comparison.ok]
     assert not bad, "\n".join(bad[:10])
     print("worst", worst(log)[:2], gen.counts)
-    # Batches exercised both outcomes of eq. (5), a point replacing one of its own batch included.
+    # Batches exercised both outcomes of eq. (5), a point replacing one of its own batch included,
+    # and batch removals every outcome of a removal.
     for kind in ("batch:replace_ref", "batch:replace_via", "batch:append"):
         assert gen.counts.get(kind, 0) >= 5, (kind, gen.counts)
+    for kind in ("batchrm:restore", "batchrm:delete", "batchrm:hidden"):
+        assert gen.counts.get(kind, 0) >= 3, (kind, gen.counts)
 
 
 def test_mixture_batches_equal_product_of_local_direct_solves() -> None:
@@ -64,7 +67,8 @@ def test_mixture_batches_equal_product_of_local_direct_solves() -> None:
         40,
         rng,
         _checker(mix, truths, s, P, rng),
-        p_batch=0.35,
+        p_batch=0.3,
+        p_batch_remove=0.2,
     )
     bad = [f"op {c.n_ops}: {c.comparison}" for c in log if not c.comparison.ok]
     assert not bad, "\n".join(bad)
@@ -196,7 +200,64 @@ def test_baselines_take_batches() -> None:
     with pytest.raises(ValueError, match="time range"):
         b.add_via_points(np.array([s[0], 1e3]), M[:2])
     assert len(b.via_points) == 3  # unchanged by the refusal
+    a.remove_via_point(want[0])
+    a.remove_via_point(want[2])
+    b.remove_via_points([want[0], want[2]])
+    assert_array_equal(b.predict(ref.s)[0], a.predict(ref.s)[0])
+    with pytest.raises(ValueError, match="unknown via-point id 0"):
+        b.remove_via_points([want[1], 0])
+    assert sorted(b.via_points) == [want[1]]
     ns = NullSpaceKMP(ref, kh=50.0, maxiter=50)
     ids = ns.add_via_points(s, M)
     assert ids == [0, 1, 2] and sorted(ns.via_points) == ids
     assert np.all(np.isfinite(ns.predict_mean(ref.s)))
+    ns.remove_via_points([2, 0])
+    assert sorted(ns.via_points) == [1]
+
+
+@pytest.mark.parametrize("check_every", [1, 3])
+def test_batches_with_the_drift_guard_due_after_a_drag(check_every: int) -> None:
+    """The guard (every ``check_every`` operations) re-solves after drags; in a batch it runs
+    once the coefficients are current again, and the model equals one fed point by point.
+    (With 3, the guard falls due inside the batch, on the drag's pending re-solve.)"""
+    _, s, mu, _, ref = _problem(30, 1, 2, seed=47)
+    one = ikmp.InstantKMP(ref, **P.kwargs(), check_every=check_every)
+    batch = ikmp.InstantKMP(ref, **P.kwargs(), check_every=check_every)
+    S = np.array([s[-1] + 0.3, s[-1] + 0.6, 0.5 * (s[3] + s[4])])  # appends
+    M = mu[[-1, -1, 3]] + 0.1
+    for m in (one, batch):
+        vid = m.add_via_point(s[10], mu[10] + 0.2)
+        m.move_via_point(vid, mu[10] + 0.3)  # a drag: the guard re-solves at its next check
+    want = [one.add_via_point(x, y) for x, y in zip(S, M, strict=True)]
+    assert batch.add_via_points(S, M) == want
+    for m in (one, batch):
+        m.move_via_point(want[0], M[0] + 0.1)
+    for vid in want[:2]:
+        one.remove_via_point(vid)
+    batch.remove_via_points(want[:2])
+    q = np.linspace(s[0], s[-1] + 1.0, 29)
+    for a, b in zip(batch.predict(q), one.predict(q), strict=True):
+        assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    assert batch._ops == one._ops  # every point counted as an operation
+
+
+def test_remove_via_points_bad_ids_change_nothing() -> None:
+    _, s, mu, _, ref = _problem(30, 1, 2, seed=48)
+    for m in (ikmp.InstantKMP(ref, **P.kwargs()), ikmp.MixtureKMP(ref, n_models=3, **P.kwargs())):
+        ids = m.add_via_points(s[[4, 9, 15]], mu[[4, 9, 15]] + 0.1)
+        q = np.linspace(s[0], s[-1], 17)
+        before = m.predict(q)
+        for bad, msg in [
+            ([ids[0], 99], "unknown via-point id 99"),
+            ([ids[1], ids[1]], f"via-point id {ids[1]} is given twice"),
+            ([True], "unknown via-point id True"),
+            (ids[0], "vids must be a sequence"),
+            ("01", "vids must be a sequence"),
+        ]:
+            with pytest.raises(ValueError, match=re.escape(msg)):
+                m.remove_via_points(bad)
+        m.remove_via_points([])  # nothing to remove: nothing changes
+        for a, b in zip(m.predict(q), before, strict=True):
+            assert_array_equal(a, b)
+        m.remove_via_points(ids[::-1])
+        assert not m.via_points

@@ -1036,6 +1036,12 @@ def test_dual_arm_batch_equals_one_at_a_time(demos: tuple[Any, Any], model: str)
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
     for d in (one, batch):
         d.move_via_point(want[1], left_pose=L[2])
-        d.remove_via_point(want[0])
+    one.remove_via_point(want[0])
+    one.remove_via_point(want[2])
+    batch.remove_via_points([want[0], want[2]])
     for a, b in zip(batch.predict(t), one.predict(t), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    assert list(batch.via_points) == [want[1]]
+    with pytest.raises(ValueError, match="unknown via-point id"):
+        batch.remove_via_points([want[1], want[0]])
+    assert list(batch.via_points) == [want[1]]

@@ -31,6 +31,7 @@ optimiser, its objective and the box are the choices described in Section VI-A o
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,7 @@ from .._validation import FloatArray, as_inputs, kmp_hyperparameters, positive
 from ..kernels import rbf
 from ..kmp import KMP
 from ..reference import OnReference, ReferenceTrajectory
-from ..viapoints import ViaPoint, copy_points
+from ..viapoints import ViaPoint, check_ids, copy_points
 
 
 class NullSpaceKMP(OnReference):
@@ -178,6 +179,12 @@ class NullSpaceKMP(OnReference):
         """Remove ``vid`` and re-optimise."""
         self._check_id(vid)
         self._commit({k: v for k, v in self._via.items() if k != vid})
+
+    def remove_via_points(self, vids: Sequence[int]) -> None:
+        """Remove several points and re-optimise once."""
+        ids = set(check_ids(vids, self._check_id))
+        if ids:
+            self._commit({k: v for k, v in self._via.items() if k not in ids})
 
     def _check_id(self, vid: int) -> None:
         if (

@@ -33,7 +33,7 @@ from ..datasets import Demos
 from ..datasets._demos import validate_demos
 from ..kmp import DEFAULT_SIGMA_BAR
 from ..reference import ReferenceTrajectory
-from ..viapoints import ViaPoint, check_points, copy_points
+from ..viapoints import ViaPoint, check_ids, check_points, copy_points
 
 
 def _promp_class() -> Any:
@@ -251,6 +251,14 @@ class ProMP:
         self._check_id(vid)
         del self._via[vid]
         self._condition()
+
+    def remove_via_points(self, vids: Sequence[int]) -> None:
+        """Remove several points and recondition the prior on the others once."""
+        ids = check_ids(vids, self._check_id)
+        if ids:
+            for vid in ids:
+                del self._via[vid]
+            self._condition()
 
     def predict(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Mean ``(Q, D)`` and covariance ``(Q, D, D)`` of the conditioned ProMP at times ``s``."""
