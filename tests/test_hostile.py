@@ -631,7 +631,10 @@ def operations(draw: st.DrawFn, ref: ReferenceTrajectory) -> list[tuple[str, Any
     for _ in range(draw(st.integers(1, 8))):
         kind = draw(
             st.sampled_from(
-                ["add", "add", "add", "add_many", "move", "remove", "bad_id", "predict"]
+                [
+                    *("add", "add", "add", "add_many"),
+                    *("move", "remove", "remove_many", "bad_id", "predict"),
+                ]
             )
         )
         if kind == "add":
@@ -656,6 +659,14 @@ def operations(draw: st.DrawFn, ref: ReferenceTrajectory) -> list[tuple[str, Any
                 S = np.stack(S)
             ops.append(("add_many", (S, M, sig)))
             n_adds += k
+        elif kind == "remove_many" and n_adds >= 2:
+            # live points by position (possibly the same twice), sometimes with a careless id
+            unique = draw(st.sampled_from([True, True, False]))
+            which = draw(
+                st.lists(st.integers(0, n_adds - 1), min_size=2, max_size=3, unique=unique)
+            )
+            extra = draw(st.sampled_from([*(None,) * len(BAD_IDS), *BAD_IDS]))
+            ops.append(("remove_many", (which, extra)))
         elif kind in ("move", "remove") and n_adds:
             which = draw(st.integers(0, n_adds - 1))
             arg = point_mean(draw, ref.output_dim) if kind == "move" else None
@@ -760,6 +771,18 @@ def run_operations(
                             quiet(partial(eq5.add, vid, pt.s, pt.mu, pt.sigma))
                         except Ambiguous:
                             eq5 = None
+        elif kind == "remove_many":
+            which, extra = arg
+            # live points by position (repeats possible); with none left, an id never given
+            vids: list[Any] = [live[w % len(live)] if live else -1 for w in which]
+            if extra is not None:
+                vids.append(extra)
+            rejected, res = outcome(("id", "vids", "K", "Schur"), model.remove_via_points, vids)
+            if not rejected:
+                for vid in vids:
+                    live.remove(vid)
+                    if eq5 is not None:
+                        eq5.remove(vid)
         elif kind in ("move", "remove"):
             which, mu = arg
             vid = added[which] if which < len(added) else None
