@@ -21,14 +21,7 @@ from scipy.linalg import lapack
 
 from ._blas import one_thread, process_threads
 from ._inverse import NotPositiveDefinite, SymmetricInverse
-from ._validation import (
-    FloatArray,
-    as_inputs,
-    as_spd,
-    as_vector,
-    kmp_hyperparameters,
-    positive,
-)
+from ._validation import FloatArray, as_inputs, as_spd, as_vector, kmp_hyperparameters, positive
 from .kernels import rbf
 from .reference import OnReference, ReferenceTrajectory
 from .viapoints import (
