@@ -541,24 +541,21 @@ class Session:
 
     def _add(self, track: str, s: FloatArray, y: FloatArray) -> int:
         self._check_workspace(track, y)
-        mid = self.models[track].add(s, y)
+        return self._record(track, s, y, self.models[track].add(s, y))
+
+    def _add_many(self, track: str, S: FloatArray, Y: FloatArray) -> list[int]:
+        for y in Y:
+            self._check_workspace(track, y)
+        mids = self.models[track].add_many(S, Y)
+        return [self._record(track, S[i].copy(), Y[i].copy(), m) for i, m in enumerate(mids)]
+
+    def _record(self, track: str, s: FloatArray, y: FloatArray, mid: int) -> int:
+        """The session's id for the point its track's model took as ``mid``."""
         vid = self.next_vid
         self.next_vid += 1
         self.via[vid] = Via(track, s, y)
         self.mids[vid] = mid
         return vid
-
-    def _add_many(self, track: str, S: FloatArray, Y: FloatArray) -> list[int]:
-        for y in Y:
-            self._check_workspace(track, y)
-        vids = []
-        for i, mid in enumerate(self.models[track].add_many(S, Y)):
-            vid = self.next_vid
-            self.next_vid += 1
-            self.via[vid] = Via(track, S[i].copy(), Y[i].copy())
-            self.mids[vid] = mid
-            vids.append(vid)
-        return vids
 
     def _do_add(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
         track = self._check_track(a.get("track", "main"))

@@ -604,11 +604,12 @@ class InstantKMP(KMPBase):
         return mats
 
     def _update(self, plan: Plan, point: ViaPoint | None, solve: bool = True) -> None:
-        """``solve=False``: update the inverses only, leaving the mean coefficients to
-        :meth:`_resolve` after the last of several updates (:meth:`_add_many`)."""
+        """``solve=False``: update the inverses only, leaving the mean coefficients (and the
+        operation count) to :meth:`_in_turn` after the last of several updates."""
         if plan.kind == "none":
             self._set.commit(plan, point)
-            self._tick()
+            if solve:
+                self._tick()
             return
         D = self.output_dim
         j, J = plan.slot, slice(plan.slot * D, (plan.slot + 1) * D)
@@ -616,45 +617,32 @@ class InstantKMP(KMPBase):
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite results: checked below
             self._incremental(plan, point, D, j, J, mats, solve)
 
-    def _add_many(self, ids: list[int], points: list[ViaPoint]) -> None:
-        """Several desired points in turn (eq. 5 for each), the inverses updated by eqs. (12)
-        and (15) for each and the mean coefficients solved for once, after the last."""
-        if len(points) == 1:
-            self._add(ids[0], points[0])
-            return
-        for vid, point in zip(ids, points, strict=True):
-            self._update(self._set.plan_add(vid, point), point, solve=False)
-        self._resolve(removal=False)
-        for _ in range(len(points) - 1):  # (counted once the coefficients are current again)
-            self._tick()
-
-    def _remove_many(self, ids: list[int]) -> None:
-        """Several desired points removed in turn (eq. 12, or the replacement restoring what
-        each replaced), the mean coefficients solved for once, after the last."""
-        if len(ids) == 1:
-            self._remove(ids[0])
-            return
-        for vid in ids:
-            plan = self._set.plan_remove(vid)
-            if plan.kind == "none":  # a hidden point: only the stacks change
-                self._set.commit(plan)
+    def _in_turn(self, steps: list[tuple[int, ViaPoint | None]], removal: bool) -> None:
+        """Several changes in turn (see :meth:`KMPBase._in_turn`): the inverses updated by eqs.
+        (12) and (15) for each, the mean coefficients solved for once, after the last; then each
+        change counted as an operation (the drift guard runs on current coefficients)."""
+        if len(steps) == 1:  # the single update (its solve may follow the previous one's)
+            vid, point = steps[0]
+            if point is None:
+                self._remove(vid)
             else:
-                self._update(plan, None, solve=False)
-        self._resolve(removal=True)
-        for _ in range(len(ids) - 1):  # (counted once the coefficients are current again)
-            self._tick()
-
-    def _resolve(self, removal: bool) -> None:
-        """The mean coefficients ``(K + lambda_m Sigma)^-1 mu`` from the updated inverse (its
-        dense part's product ``B mu`` is kept through the updates), refined; then the checks of
-        an update (``removal``: of one that removed points)."""
+                self._add(vid, point)
+            return
+        for vid, point in steps:
+            plan = self._set.plan_remove(vid) if point is None else self._set.plan_add(vid, point)
+            self._update(plan, point, solve=False)
         mu = self._set.mu.reshape(-1)
-        Wm = self._Wm
-        x = self._Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite results: checked
-            self._coef = self._refine(Wm, self.lambda_mean, mu, x)
+            self._coef = self._refine(self._Wm, self.lambda_mean, mu, self._Wm_mu(mu))
             self._mres = None
             self._finish_update(removal)
+        for _ in range(len(steps) - 1):
+            self._tick()
+
+    def _Wm_mu(self, mu: FloatArray) -> FloatArray:
+        """``W_m mu`` from the kept dense product ``B mu`` (no pass over ``B``)."""
+        Wm = self._Wm
+        return self._Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
 
     def _incremental(
         self,
@@ -779,7 +767,7 @@ class InstantKMP(KMPBase):
             if kept is not None:  # the old solution without slot j, its residual known
                 x, known = kept
             else:
-                x = Bmu + (Wm.U @ (Wm.S @ (Wm.U.T @ mu)) if Wm.rank else 0.0)
+                x = self._Wm_mu(mu)
         may_stop = known is not None or plan.kind == "append"
         self._coef = self._refine(Wm, self.lambda_mean, mu, x, may_stop, known)
         if self._stopped is None:

@@ -443,11 +443,18 @@ class KMPBase(OnReference):
         self._update(self._set.plan_add(vid, point), point)
 
     def _add_many(self, ids: list[int], points: list[ViaPoint]) -> None:
-        """Desired points ``points`` under ids ``ids``, in turn; the batch model refits once."""
-        for vid, point in zip(ids, points, strict=True):
-            self._set.commit(self._set.plan_add(vid, point), point)
+        """Desired points ``points`` under ids ``ids``, in turn (see :meth:`_in_turn`)."""
+        self._in_turn(list(zip(ids, points, strict=True)), removal=False)
+
+    def _in_turn(self, steps: list[tuple[int, ViaPoint | None]], removal: bool) -> None:
+        """Changes made in turn, each planned by eq. (5) against the set the previous one left:
+        ``(id, point)`` adds the point, ``(id, None)`` removes point ``id``; the mean
+        coefficients are solved for once, after the last (the batch model refits once)."""
+        for vid, point in steps:
+            plan = self._set.plan_remove(vid) if point is None else self._set.plan_add(vid, point)
+            self._set.commit(plan, point)
         self._refit()
-        self._check_conditioning()
+        self._check_conditioning(removal=removal)
 
     def _transaction(self, change: Callable[[], None]) -> None:
         """Apply ``change`` all or nothing (see :func:`all_or_nothing`)."""
@@ -491,11 +498,8 @@ class KMPBase(OnReference):
             self._transaction(lambda: self._remove_many(ids))
 
     def _remove_many(self, ids: list[int]) -> None:
-        """Desired points ``ids`` removed in turn; the batch model refits once."""
-        for vid in ids:
-            self._set.commit(self._set.plan_remove(vid))
-        self._refit()
-        self._check_conditioning(removal=True)
+        """Desired points ``ids`` removed in turn (see :meth:`_in_turn`)."""
+        self._in_turn([(vid, None) for vid in ids], removal=True)
 
     def _check_id(self, vid: int) -> None:
         if (

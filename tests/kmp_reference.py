@@ -391,6 +391,14 @@ class OpGenerator:
         mu = self.mu[i] + 0.3 * self.extent * self.rng.standard_normal(D)
         return Op("add", self.next_key, s, mu, self._sigma(D), where)
 
+    def commit_counted(self, op: Op, prefix: str) -> None:
+        """:meth:`commit`, also counting the eq. (5) outcomes of ``op`` as ``prefix + kind``."""
+        before = dict(self.counts)
+        self.commit(op)
+        for kind, c in list(self.counts.items()):
+            if c > before.get(kind, 0) and ":" not in kind:
+                self.counts[prefix + kind] = self.counts.get(prefix + kind, 0) + 1
+
     def commit(self, op: Op) -> None:
         """Apply ``op`` to the eq. (5) models and the generator's own state."""
         self.counts[op.kind + ":" + op.where] = self.counts.get(op.kind + ":" + op.where, 0) + 1
@@ -606,11 +614,7 @@ def run_sequence(
         if p_batch_remove and len(gen.live) >= 2 and rng.random() < p_batch_remove:
             keys = [int(x) for x in rng.permutation(list(gen.live))[: int(rng.integers(2, 4))]]
             for key in keys:
-                before = dict(gen.counts)
-                gen.commit(Op("remove", key))
-                for kind, c in list(gen.counts.items()):
-                    if c > before.get(kind, 0) and ":" not in kind:
-                        gen.counts["batchrm:" + kind] = gen.counts.get("batchrm:" + kind, 0) + 1
+                gen.commit_counted(Op("remove", key), "batchrm:")
             for name, m in models.items():
                 m.remove_via_points([ids[name].pop(key) for key in keys])  # type: ignore[attr-defined]
         elif p_batch and rng.random() < p_batch:
@@ -619,11 +623,7 @@ def run_sequence(
                 if len(gen.live) >= gen.max_live:
                     break
                 op = gen.next_add()
-                before = dict(gen.counts)
-                gen.commit(op)
-                for kind, c in list(gen.counts.items()):
-                    if c > before.get(kind, 0) and ":" not in kind and kind != "hidden":
-                        gen.counts["batch:" + kind] = gen.counts.get("batch:" + kind, 0) + 1
+                gen.commit_counted(op, "batch:")
                 batch.append(op)
             if batch:
                 for name, m in models.items():

@@ -738,22 +738,28 @@ def run_operations(
     ref = model.ref
     eq5 = Eq5Model(ref.s, ref.mu, ref.sigma, zeta=model.zeta) if track_eq5 else None
     live: list[int] = []  # library ids of the accepted, not yet removed, points
-    added: list[int | None] = []  # per add op: its id, or None when it was rejected
+    added: list[int | None] = []  # per added point: its id, or None when it was rejected
+
+    def accepted(vid: int) -> None:
+        nonlocal eq5
+        added.append(vid)
+        live.append(vid)
+        if eq5 is not None:
+            pt = model.via_points[vid]
+            try:
+                quiet(partial(eq5.add, vid, pt.s, pt.mu, pt.sigma))
+            except Ambiguous:
+                eq5 = None
+
     for kind, arg in ops:
         before = snapshot(model, query)
         if kind == "add":
             names = ("s_bar", "mu_bar", "sigma_bar", "K", "Schur", "overflow")
             rejected, res = outcome(names, model.add_via_point, *arg)
-            vid = None if rejected else res
-            added.append(vid)
-            if not rejected:
-                live.append(vid)
-                if eq5 is not None:
-                    pt = model.via_points[vid]
-                    try:
-                        quiet(partial(eq5.add, vid, pt.s, pt.mu, pt.sigma))
-                    except Ambiguous:
-                        eq5 = None
+            if rejected:
+                added.append(None)
+            else:
+                accepted(res)
         elif kind == "add_many":
             names = ("s_bars", "mu_bars", "sigma_bars", "K", "Schur", "overflow")
             rejected, res = outcome(names, model.add_via_points, *arg)
@@ -762,15 +768,8 @@ def run_operations(
                 added.extend([None] * k)
             else:
                 assert len(res) == k and res == sorted(res), res
-                added.extend(res)
-                live.extend(res)
                 for vid in res:
-                    if eq5 is not None:
-                        pt = model.via_points[vid]
-                        try:
-                            quiet(partial(eq5.add, vid, pt.s, pt.mu, pt.sigma))
-                        except Ambiguous:
-                            eq5 = None
+                    accepted(vid)
         elif kind == "remove_many":
             which, extra = arg
             # live points by position (repeats possible); with none left, an id never given
