@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
@@ -60,6 +61,11 @@ REFINE_MORE = 1e-6
 #: test_covariance_error_bound prints it beside the exact error and the order floor, ~1e-15, of
 #: a direct solve), so the tolerance sits above that floor.
 COV_ERROR_TOL = 1e-12
+
+#: A point whose term of that bound is past ``COV_ERROR_TOL / STIFF_SHARE`` is corrected by
+#: :meth:`KMPBase._stiff_correction` (when at most :data:`MAX_STIFF` are, per query).
+STIFF_SHARE = 16.0
+MAX_STIFF = 8
 
 #: Covariance of a desired point when none is given: the paper's choice for exact adaptation.
 DEFAULT_SIGMA_BAR = 1e-9
@@ -648,6 +654,18 @@ class KMPBase(OnReference):
         out += lam * np.matmul(sigma, Xr)
         return out.reshape(X.shape)
 
+    def _matvec_both(self, lam: float, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """``(K + lambda Sigma) x`` and ``|K + lambda Sigma| |x|`` for x of shape (n D,), reading
+        the kernel cache once (as :meth:`_matvec` twice)."""
+        n, D = self._set.n, self.output_dim
+        X = x.reshape(n, D)
+        XX = np.concatenate([X, np.abs(X)], axis=1)  # (n, 2 D)
+        KX = self._K @ XX
+        sigma = self._set.sigma
+        Mx = KX[:, :D] + lam * np.matmul(sigma, X[:, :, None])[:, :, 0]
+        Mx_abs = KX[:, D:] + lam * np.matmul(np.abs(sigma), XX[:, D:, None])[:, :, 0]
+        return Mx.reshape(-1), Mx_abs.reshape(-1)
+
     def _cov_rhs_residual(self, kq: FloatArray, T: FloatArray) -> FloatArray:
         """``R = k*^T - (K + lambda_c Sigma) T`` in the layout of T, ``(Q D, n D)``.
 
@@ -687,13 +705,15 @@ class KMPBase(OnReference):
         :mod:`ikmp.instant`). ``_stopped`` records those of a solution returned unrefined.
         """
         self._stopped = None
-        if known is None:
-            r = b - self._matvec(lam, x)
+        if known is not None:
+            r, Mx_abs = known
+        elif may_stop:  # M x and |M| |x| in one pass over the kernel cache
+            Mx, Mx_abs = self._matvec_both(lam, x)
+            r = b - Mx
         else:
-            r = known[0]
+            r = b - self._matvec(lam, x)
         self._residual = _relative(r, b)
         if may_stop:
-            Mx_abs = self._matvec(lam, x, absolute=True) if known is None else known[1]
             if _backward_error(r, Mx_abs, b) <= backward_tolerance(b.shape[0]):
                 self._stopped = (r, Mx_abs)
                 return x  # as accurate as a Cholesky solve: refinement would not improve it
@@ -799,8 +819,10 @@ class KMPBase(OnReference):
 
         ``T[(q, b), :] = (W k*^T)[:, b]`` (O(Q n^2 D^2)) and its exact residual ``R`` (see
         :meth:`_cov_rhs_residual`) are given; T and R are refined in place. One refinement step
-        against the exact matrix is free (it needs no second pass over W, see the code); up to
-        two more are taken for the queries whose error bound is past :data:`COV_ERROR_TOL`.
+        against the exact matrix is free (it needs no second pass over W, see the code). A query
+        whose error bound is past :data:`COV_ERROR_TOL` first has its few dominant points
+        corrected (:meth:`_stiff_correction`, no pass over W), then takes up to two refinement
+        steps while the bound stays past it.
         """
         Q, n = kq.shape
         D = self.output_dim
@@ -815,7 +837,8 @@ class KMPBase(OnReference):
         P = self._set.precision / lam  # NaN where a covariance is singular: refine
         trP = np.repeat(np.einsum("iaa->i", P), D)  # per column (i, a) of R
         ill = np.arange(Q)
-        for _ in range(2):
+        corrected, steps = False, 0
+        while True:
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
             Rr = R if ill.size == Q else R[rows]
             # First the looser sum_i trace(P_i) |R_qi|^2 (a few flops a value), then the bound
@@ -824,10 +847,19 @@ class KMPBase(OnReference):
             if not ill.size:
                 break
             Ri = R.reshape(Q, D, n, D)[ill]
-            bound = np.einsum("qbia,iac,qbic->qb", Ri, P, Ri, optimize=True).max(axis=1)
-            ill = ill[~(bound <= COV_ERROR_TOL)]
+            RR = (Ri[..., :, None] * Ri[..., None, :]).reshape(*Ri.shape[:3], D * D)
+            terms = np.einsum("qbix,ix->qbi", RR, P.reshape(n, D * D))  # R_qbi^T P_i R_qbi
+            keep = ~(terms.sum(axis=2).max(axis=1) <= COV_ERROR_TOL)
+            ill, terms = ill[keep], terms[keep]
             if not ill.size:
                 break
+            if not corrected:
+                corrected = True
+                if self._stiff_correction(ill, terms.max(axis=1), T, R):
+                    continue  # (the bound of those queries again)
+            if steps == 2:
+                break
+            steps += 1
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
             T[rows] += W.rdot(R[rows])
             R[rows] = self._cov_rhs_residual(kq[ill], T[rows])
@@ -838,6 +870,40 @@ class KMPBase(OnReference):
         T3 = T.reshape(Q, D, n * D)
         out += np.matmul(R.reshape(Q, D, n * D), T3.transpose(0, 2, 1))  # [q, b, c] = T_c . R_b
         return 0.5 * (out + out.transpose(0, 2, 1))
+
+    def _stiff_correction(
+        self, ill: npt.NDArray[np.intp], terms: FloatArray, T: FloatArray, R: FloatArray
+    ) -> bool:
+        """Block Jacobi at the points that dominate the error bound of queries ``ill``.
+
+        A stiff desired point (``sigma_bar = 1e-9 I``) weighs its residual by ``1e9`` in the
+        bound of :meth:`_quadratic_form`, while ``M^-1`` is far smaller there (the neighbours
+        carry it), so the bound can pass the tolerance with an error far below it. For each such
+        point ``i`` of query ``q`` (term ``terms[q, i]`` past ``COV_ERROR_TOL /``
+        :data:`STIFF_SHARE`, at most :data:`MAX_STIFF` points) ``T_qi += R_qi M_ii^-1`` zeroes
+        ``R_qi``, and ``R_q -= dT_qi (K_i. (x) I)`` keeps ``R`` exact: one kernel-cache row per
+        point instead of a pass over ``W``, and a choice made per query. Returns whether any
+        point was corrected.
+        """
+        n, D = self._set.n, self.output_dim
+        pick = terms > COV_ERROR_TOL / STIFF_SHARE  # (q, i), per query
+        if not pick.any() or pick.sum(axis=1).max() > MAX_STIFF:
+            return False
+        if not (T.flags.c_contiguous and R.flags.c_contiguous):  # (updated through views)
+            return False
+        slots = np.flatnonzero(pick.any(axis=0))
+        K, lam, sigma = self._K, self.lambda_cov, self._set.sigma[slots]
+        Mss = K[slots, slots][:, None, None] * np.eye(D) + lam * sigma
+        Minv = np.linalg.inv(Mss)  # (S, D, D), symmetric positive definite blocks
+        Q = T.shape[0] // D
+        R4, T4 = R.reshape(Q, D, n, D), T.reshape(Q, D, n, D)
+        # dT[q, b, s, :] = R[q, b, s, :] M_ss^-1 where query q picked s, else exactly 0
+        dT = np.einsum("qbsa,sac->qbsc", R4[ill][:, :, slots], Minv) * pick[:, None, slots, None]
+        for q, d in zip(ill, dT, strict=True):
+            T4[q][:, slots] += d
+            R4[q] -= np.einsum("si,bsa->bia", K[slots], d)
+            R4[q][:, slots] -= lam * np.einsum("bsa,sac->bsc", d, sigma)
+        return True
 
 
 class KMP(KMPBase):

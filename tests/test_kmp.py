@@ -468,6 +468,93 @@ def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
     assert all(w.rank <= max_rank for lm in m.models for w in (lm._Wm, lm._Wc))
 
 
+def _stiff_local_model() -> tuple[ikmp.InstantKMP, np.ndarray, float]:
+    """A mixture's local model (the core benchmark's first quarter at N = 1000) and queries."""
+    from ikmp.bench.core import HYPER, _query, core_reference
+
+    full = core_reference(1000)
+    ref = full.subset(np.arange(250))
+    scale = float(np.linalg.norm(np.ptp(ref.mu, axis=0)))
+    return ikmp.InstantKMP(ref, **HYPER), _query(full), scale
+
+
+def test_stiff_correction_keeps_the_residual_exact() -> None:
+    """KMPBase._stiff_correction: T changes only at the picked points of the picked queries, R
+    is still k*^T - M T (checked against the dense matrix), and R vanishes at those points."""
+    from ikmp.kernels import rbf
+    from ikmp.kmp import COV_ERROR_TOL, STIFF_SHARE
+
+    m, q, scale = _stiff_local_model()
+    j = 120
+    m.add_via_point(m.ref.s[j], m.ref.mu[j] + 0.01 * scale, 1e-9)
+    act, D, lam = m.active_set(), 3, m.lambda_cov
+    M = dense_matrix(act.s, act.sigma, m.kh, lam)
+    kq = rbf(q, act.s, m.kh)
+    Kt = np.kron(kq, np.eye(D))
+    rng = np.random.default_rng(3)
+    T = m._Wc.dot(Kt.T).T + 1e-9 * rng.standard_normal(Kt.shape)  # an inexact solve
+    R = Kt - T @ M
+    n = act.s.shape[0]
+    terms = np.zeros((len(q), n))
+    terms[1, j] = terms[3, j] = terms[3, 7] = 1.0  # queries 1 and 3 pick these points
+    T0, R0 = T.copy(), R.copy()
+    assert m._stiff_correction(np.array([1, 3]), terms[[1, 3]], T, R)
+    changed = np.abs(T - T0).reshape(len(q), D, n, D).max(axis=(1, 3)) > 0
+    want = np.zeros_like(changed)
+    want[1, j] = want[3, j] = want[3, 7] = True
+    assert_array_equal(changed, want)
+    assert_allclose(R, Kt - T @ M, rtol=0, atol=1e-12)
+    R4, R04 = R.reshape(len(q), D, n, D), R0.reshape(len(q), D, n, D)
+    assert np.abs(R4[1, :, j]).max() <= 1e-12 * np.abs(R04[1, :, j]).max()  # alone: zeroed
+    # two points at once (Jacobi): what remains is their coupling, k(s_j, s_7) ~ 1.7e-3
+    assert np.abs(R4[3, :, [j, 7]]).max() <= 1e-2 * np.abs(R04[3, :, [j, 7]]).max()
+    # too many dominant points: nothing is changed
+    T1, R1 = T.copy(), R.copy()
+    many = np.zeros((1, n))
+    many[0, :9] = COV_ERROR_TOL  # > COV_ERROR_TOL / STIFF_SHARE at 9 > MAX_STIFF points
+    assert STIFF_SHARE > 1
+    assert not m._stiff_correction(np.array([0]), many, T, R)
+    assert_array_equal(T, T1)
+    assert_array_equal(R, R1)
+
+
+def test_stiff_points_are_corrected_without_passes_and_match_the_direct_solve(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A local model through many stiff add / remove rounds (as in the mixture benchmark): the
+    covariance solves whose bound a stiff point dominates are corrected by block Jacobi instead
+    of refinement passes over W, and every covariance equals the direct solve within
+    COV_ERROR_TOL plus its order floor."""
+    from ikmp.kmp import COV_ERROR_TOL, KMPBase
+
+    m, q, scale = _stiff_local_model()
+    taken: list[bool] = []
+    original = KMPBase._stiff_correction
+
+    def spy(self: KMPBase, *a: Any) -> bool:
+        taken.append(original(self, *a))
+        return taken[-1]
+
+    monkeypatch.setattr(KMPBase, "_stiff_correction", spy)
+    m.predict(q)
+    rng = np.random.default_rng(0)
+    p = Params(kh=m.kh, lambda_mean=m.lambda_mean, lambda_cov=m.lambda_cov)
+    worst = 0.0
+    for it in range(40):
+        j = int(rng.integers(0, 249))
+        s = m.ref.s[j] if it % 2 else 0.5 * (m.ref.s[j] + m.ref.s[j + 1])
+        vid = m.add_via_point(s, m.ref.mu[j] + 0.01 * scale, 1e-9)
+        _, cov = m.predict(q)
+        if it % 8 == 7:
+            act = m.active_set()
+            _, want = direct_predict(act.s, act.mu, act.sigma, q, p)
+            floor = order_floor(act.s, act.mu, act.sigma, q, p, rng)[1]
+            worst = max(worst, np.abs(cov - want).max() / (COV_ERROR_TOL + 100 * floor))
+        m.remove_via_point(vid)
+    assert sum(taken) >= 3, taken  # the path is exercised
+    assert worst <= 1.0, worst
+
+
 def test_covariance_error_bound() -> None:
     """The bound that decides extra covariance refinement (ikmp.kmp.COV_ERROR_TOL) holds: for the
     residual R of an approximate solve T ~ M^-1 k*^T, the exact error R^T M^-1 R of the corrected
