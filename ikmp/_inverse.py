@@ -9,10 +9,12 @@ arithmetic is that of applying each update at once; only the time it is applied 
 stream of updates costs one read of ``B`` each instead of a read and a write.
 
 ``B`` is the leading ``(m, m)`` block of a larger buffer, so that a point can be appended (eq. 15)
-or deleted (eq. 12) without copying the matrix: the bordered inverse of eq. (15) is ``B`` with its
-new border written in plus a rank-``D`` term, and a deletion is a rank-``D`` downdate followed by a
-swap of two block rows and columns. Neither term is needed for a point no other point sees (its
-kernel row truncated to zero, see :func:`ikmp.instant.kernel_support`): such updates cost O(m D).
+or deleted (eq. 12) without copying the matrix: the bordered inverse of eq. (15) is ``B`` padded
+with zero rows and columns plus a rank-``D`` term (the buffer's strip right of ``B`` is kept zero,
+so an append writes no column of ``B``: a column touches every row, one cache line and page each),
+and a deletion is a rank-``D`` downdate followed by a swap of two block rows and columns (the
+dropped block zeroed). Neither term is needed for a point no other point sees (its kernel row
+truncated to zero, see :func:`ikmp.instant.kernel_support`): such updates cost O(m D).
 """
 
 from __future__ import annotations
@@ -38,9 +40,9 @@ _versions = itertools.count()
 #: (m = 3000) on two.
 PARALLEL_FOLD = 2048
 
-#: ``(buffer, m, U's buffer, r, S, version, swaps recorded)``: what :meth:`SymmetricInverse.hold`
-#: returns and :meth:`SymmetricInverse.restore` brings back.
-InverseState = tuple[FloatArray, int, FloatArray, int, FloatArray, int, int]
+#: ``(buffer, m, U's buffer, r, S, version, swaps recorded, strip zero)``: what
+#: :meth:`SymmetricInverse.hold` returns and :meth:`SymmetricInverse.restore` brings back.
+InverseState = tuple[FloatArray, int, FloatArray, int, FloatArray, int, int, bool]
 
 
 class NotPositiveDefinite(ValueError):
@@ -133,6 +135,10 @@ class SymmetricInverse:
         #: Changes with every change of ``W`` (unique across instances): caches of products
         #: with ``W`` kept elsewhere record the version they hold for.
         self.version = next(_versions)
+        #: Whether the buffer's columns past ``m`` are zero in its first ``m`` rows (the strip
+        #: right of ``B``): then :meth:`append` defers its border with the rest of eq. (15)
+        #: instead of writing a column into every row of ``B``.
+        self._strip_zero = not buf[: self._m, self._m :].any()
 
     @property
     def U(self) -> FloatArray:
@@ -145,16 +151,28 @@ class SymmetricInverse:
         recorded swaps). Holds nest."""
         self.holds += 1
         self._held.append((self._buf, self._Ubuf, self._m))
-        return (self._buf, self._m, self._Ubuf, self._r, self.S, self.version, len(self.swaps))
+        return (
+            self._buf,
+            self._m,
+            self._Ubuf,
+            self._r,
+            self.S,
+            self.version,
+            len(self.swaps),
+            self._strip_zero,
+        )
 
     def restore(self, state: InverseState) -> None:
         """Undo every change since :meth:`hold` returned ``state``, bit for bit, and end that
         hold."""
-        self._buf, self._m, self._Ubuf, self._r, self.S, self.version, n_swaps = state
+        self._buf, self._m, self._Ubuf, self._r, self.S, self.version, n_swaps, zero = state
         for buf, j0, l0, D, m in reversed(self.swaps[n_swaps:]):
             if buf is self._buf:  # (a buffer regrown since then left this one untouched)
                 _swap_blocks(buf[:m, :m], slice(j0, j0 + D), slice(l0, l0 + D))
         del self.swaps[n_swaps:]
+        if zero:  # a border written since (after a deletion) lies in the held strip
+            self._buf[: self._m, self._m :] = 0.0
+        self._strip_zero = zero
         self.holds -= 1
         self._held.pop()
 
@@ -165,6 +183,14 @@ class SymmetricInverse:
         self._held.pop()
         if not self.holds:
             self.swaps.clear()
+            self._clear_strip()
+
+    def _clear_strip(self) -> None:
+        """Zero the strip right of ``B`` (one write per row, as one column write) when a
+        deletion left data there, so that the next :meth:`append` writes no column."""
+        if not self._strip_zero:
+            self._buf[: self._m, self._m :] = 0.0
+            self._strip_zero = True
 
     def _reserve(self, rows: int, cols: int) -> None:
         """Room in ``U``'s buffer for ``rows`` rows and ``cols`` columns (a copy when it grows)."""
@@ -315,19 +341,27 @@ class SymmetricInverse:
         self._r = 0
         self.S = np.empty((0, 0))
 
-    def append(self, u: FloatArray, Gamma_inv: FloatArray) -> bool:
+    def append(self, u: FloatArray, Gamma_inv: FloatArray) -> tuple[bool, bool]:
         """Eq. (15): border ``W`` with ``D`` rows and columns, in place.
 
-        ``[[W + u G u^T, -u G], [-G u^T, G]]`` with ``G = Gamma^-1``: the border is written into
-        ``B`` (O(m D)) and ``u G u^T`` is deferred, or nothing when ``u`` is zero (a point its
-        kernel truncated away from every other, see :func:`ikmp.instant.kernel_support`).
-        Returns True when it folded the correction into ``B``.
+        ``[[W + u G u^T, -u G], [-G u^T, G]]`` with ``G = Gamma^-1`` is ``W`` padded with zeros
+        plus ``v G v^T``, ``v = [u; -I]``: when the strip right of ``B`` is zero that whole term
+        is deferred (``B`` gains zero rows, O(c D) written, no column); otherwise the border is
+        written into ``B`` (a column into every row, O(m D)) and ``u G u^T`` is deferred. A point
+        its kernel truncated away from every other (``u`` zero, see
+        :func:`ikmp.instant.kernel_support`) writes ``G`` into ``B`` and defers nothing.
+
+        Returns
+        -------
+        folded : whether the correction was folded into ``B``.
+        bordered : whether ``B`` holds the border (else ``B``'s new rows are zero).
         """
         m, D = u.shape
         m2 = m + D
         self.version = next(_versions)
         if m2 > self._buf.shape[0]:
             self._buf = padded_square(self.B, m2 + slack_points(m2 // D) * D)
+            self._strip_zero = True
         elif self.holds and (
             any(sw[0] is self._buf for sw in self.swaps)
             or any(b is self._buf and m < held_m for b, _, held_m in self._held)
@@ -335,12 +369,19 @@ class SymmetricInverse:
             # A deletion since a hold shrank W or swapped blocks of this buffer: the rows written
             # now are a held state's (or are undone by its swap), so write into a copy.
             self._buf = self._buf.copy()
-        uG = u @ Gamma_inv
-        self._buf[:m, m:m2] = -uG
-        self._buf[m:m2, :m] = -uG.T
-        self._buf[m:m2, m:m2] = Gamma_inv
-        r = self._r
         coupled = bool(u.any())
+        deferred = coupled and self._strip_zero
+        rows = self._buf[m:m2]
+        if deferred:
+            rows[:] = 0.0  # (the strip past m2 stays zero)
+        else:
+            uG = u @ Gamma_inv
+            if coupled or not self._strip_zero:  # (a zero strip holds a zero border already)
+                self._buf[:m, m:m2] = -uG
+            rows[:, :m] = -uG.T
+            rows[:, m2:] = 0.0
+            rows[:, m:m2] = Gamma_inv
+        r = self._r
         if any(Ub is self._Ubuf and m < held_m for _, Ub, held_m in self._held):
             self._Ubuf = self._Ubuf.copy()  # (likewise: the rows written now are a held state's)
         self._reserve(m2, r + D if coupled else r)
@@ -348,13 +389,13 @@ class SymmetricInverse:
         Ub[m:m2, :r] = 0.0  # the new point's rows of the earlier terms
         self._m = m2
         if not coupled:
-            return False
-        # The deferred term u G u^T of the old rows: U and S gain D columns (written in place).
+            return False, True
+        # The deferred term (v G v^T or u G u^T): U and S gain D columns (written in place).
         Ub[:m, r : r + D] = u
-        Ub[m:m2, r : r + D] = 0.0
+        Ub[m:m2, r : r + D] = -np.eye(D) if deferred else 0.0
         self._r = r + D
         self.S = _blockdiag(self.S, Gamma_inv)
-        return self._fold_if_due()
+        return self._fold_if_due(), not deferred
 
     def delete(
         self, j: int, D: int, w: FloatArray | None = None, WJJ_inv: FloatArray | None = None
@@ -386,16 +427,23 @@ class SymmetricInverse:
         wk = w.copy()
         wk[J] = 0.0
         folded = self.add(wk, -WJJ_inv) if wk.any() else False
+        L = slice(last * D, m)
         if j != last:
-            L = slice(last * D, m)
-            _swap_blocks(self.B, J, L)
-            if self.holds:  # undone by a restore: B's swap is recorded, U's buffer is copied
+            # Undone by a restore: B's swap is recorded, U's buffer is copied. Otherwise block L
+            # is dropped: it is zeroed instead of receiving block J (the strip stays zero).
+            _swap_blocks(self.B, J, L, keep=bool(self.holds))
+            if self.holds:
                 self.swaps.append((self._buf, J.start, L.start, D, m))
                 self._Ubuf = self._Ubuf.copy()
             U = self.U
             tmp = U[J].copy()
             U[J] = U[L]
             U[L] = tmp
+        elif not self.holds:
+            self._buf[:m, L] = 0.0
+            self._buf[L, :m] = 0.0
+        if self.holds:  # block L's data stays for a restore: cleared on the last release
+            self._strip_zero = False
         self._m = m - D
         return BJ, folded
 
@@ -405,11 +453,20 @@ class SymmetricInverse:
         return self.B
 
 
-def _swap_blocks(B: FloatArray, J: slice, L: slice) -> None:
-    """Swap rows ``J`` and ``L`` of ``B``, then its columns ``J`` and ``L`` (eq. 9), in place."""
-    tmp = B[J, :].copy()
+def _swap_blocks(B: FloatArray, J: slice, L: slice, keep: bool = True) -> None:
+    """Swap rows ``J`` and ``L`` of ``B``, then its columns ``J`` and ``L`` (eq. 9), in place.
+
+    ``keep=False``: block ``L`` is dropped, so its rows and columns are zeroed instead.
+    """
+    tmp = B[J, :].copy() if keep else None
     B[J, :] = B[L, :]
-    B[L, :] = tmp
-    tmp = B[:, J].copy()
+    if tmp is None:
+        B[L, :] = 0.0
+    else:
+        B[L, :] = tmp
+    tmp = B[:, J].copy() if keep else None
     B[:, J] = B[:, L]
-    B[:, L] = tmp
+    if tmp is None:
+        B[:, L] = 0.0
+    else:
+        B[:, L] = tmp

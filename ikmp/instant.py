@@ -701,11 +701,14 @@ class InstantKMP(KMPBase):
         Wm = self._Wm
         Bmu = self._Bmu
         folded = False  # whether the mean inverse folded its correction into B
+        bordered = True  # whether an append wrote its border into the mean inverse's B
         for W, (X, Y) in zip((m for m, _ in mats), prepared, strict=True):
             if plan.kind == "replace":
                 f = W.add(X, Y)  # B unchanged unless folded
             elif plan.kind == "append":
-                f = W.append(X, Y)  # B gains the border of eq. (15)
+                f, b = W.append(X, Y)  # B gains the border of eq. (15), or zero rows
+                if W is Wm:
+                    bordered = b
             else:
                 BJ, f = W.delete(j, D, X, Y)
                 if W is Wm and not f:  # B loses block J, block `last` moves into J (eq. 9)
@@ -719,6 +722,8 @@ class InstantKMP(KMPBase):
             Bmu = Wm.B @ mu
         elif plan.kind == "replace":
             Bmu = Bmu + Wm.B_columns(j, D) @ (mu[J] - mu_old[J])
+        elif plan.kind == "append" and not bordered:  # B gained zero rows and columns
+            Bmu = np.concatenate([Bmu, np.zeros(D)])
         elif plan.kind == "append":
             uG = prepared[0][0] @ prepared[0][1]  # B's new border is -u Gamma^-1, Gamma^-1
             mu_new = mu[len(mu_old) :]

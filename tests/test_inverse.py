@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose, assert_array_equal
 
 from ikmp._inverse import SymmetricInverse, padded_square
 
@@ -64,3 +65,77 @@ def test_deferred_factor_written_in_place_and_sized_by_its_rank() -> None:
         np.testing.assert_allclose(W.dot_kron(k, D)[0].T, dense @ E, rtol=1e-12, atol=1e-10)
     assert W.rank == 12 * D  # every step added D columns
     assert W._Ubuf.shape[1] <= 512
+
+
+def _dense_append(dense: np.ndarray, u: np.ndarray, G: np.ndarray) -> np.ndarray:
+    uG = u @ G
+    return np.block([[dense + uG @ u.T, -uG], [-uG.T, G]])
+
+
+def _dense_delete(dense: np.ndarray, j: int, D: int) -> np.ndarray:
+    """Eq. (12) at block j, then the last block moved into j (as SymmetricInverse.delete)."""
+    m = dense.shape[0]
+    J = slice(j * D, (j + 1) * D)
+    w = dense[:, J]
+    out = dense - w @ np.linalg.solve(dense[J, J], w.T)
+    idx = np.arange(m // D)
+    idx[j] = m // D - 1
+    rows = (idx[: m // D - 1, None] * D + np.arange(D)).reshape(-1)
+    return out[np.ix_(rows, rows)]
+
+
+def test_appends_defer_their_border_while_the_strip_is_zero() -> None:
+    """The strip right of B (columns past m) stays zero through appends, deletions, holds,
+    restores and releases whenever the inverse says so; appends then write no column of B (the
+    border is deferred as v G v^T, v = [u; -I]); a restore brings every state back bit for bit;
+    products equal the dense inverse throughout."""
+    rng = np.random.default_rng(11)
+    D, m, cap = 2, 16, 40
+    A = rng.standard_normal((m, m))
+    A = A @ A.T + m * np.eye(m)
+    W = SymmetricInverse(padded_square(np.linalg.inv(A), cap), m=m, max_rank=12)
+    assert W._strip_zero
+    dense = np.linalg.inv(A)
+    deferred = bordered = 0
+    for step in range(300):
+        held = []
+        for _ in range(int(rng.integers(0, 3))):  # nested holds
+            held.append((W.hold(), dense.copy(), W._buf[: W.size, : W.size].copy()))
+        for _ in range(int(rng.integers(1, 4))):
+            n = W.size // D
+            if rng.uniform() < 0.5 and n < cap // D - 1:
+                u = rng.standard_normal((W.size, D)) * (rng.uniform() < 0.8) / W.size  # well posed
+                G = np.eye(D) * rng.uniform(1.0, 2.0)
+                zero = W._strip_zero
+                before = W._buf[: W.size].copy()
+                _, b = W.append(u, G)
+                if zero and u.any():
+                    assert not b
+                    # no column of the old rows was written
+                    assert_array_equal(W._buf[: W.size - D, : W.size - D], before[:, : W.size - D])
+                deferred += not b
+                bordered += b
+                dense = _dense_append(dense, u, G)
+            elif n > 2:
+                j = int(rng.integers(0, n))
+                W.delete(j, D)
+                dense = _dense_delete(dense, j, D)
+            if W._strip_zero:
+                assert not W._buf[: W.size, W.size :].any(), step
+            X = rng.standard_normal((W.size, 2))
+            scale = np.abs(dense).max() * np.abs(X).max()
+            np.testing.assert_allclose(W.dot(X), dense @ X, rtol=0, atol=1e-13 * scale)
+        while held:
+            state, d0, B0 = held.pop()
+            if rng.uniform() < 0.5:
+                W.restore(state)
+                dense = d0
+                assert W.size == B0.shape[0]
+                if not W.holds:
+                    assert_allclose(W.dense(), d0, rtol=0, atol=1e-13 * np.abs(d0).max())
+            else:
+                W.release()
+            if W._strip_zero:
+                assert not W._buf[: W.size, W.size :].any(), step
+        np.testing.assert_allclose(W.dense(), dense, rtol=1e-8, atol=1e-8)
+    assert deferred > 50 and bordered > 10, (deferred, bordered)
