@@ -119,8 +119,9 @@ class SymmetricInverse:
         self._buf = buf
         self._m = buf.shape[0] if m is None else int(m)
         self.max_rank = max_rank
-        #: ``U = _Ubuf[:m, :r]``; rows and columns past those are scratch.
-        self._Ubuf = np.empty((buf.shape[0], 0))
+        #: ``U^T = _Ubuf[:r, :m]`` (row-major ``U^T``: a new column of ``U`` is one contiguous
+        #: row, not a value in every row); rows and columns past those are scratch.
+        self._Ubuf = np.empty((0, buf.shape[0]))
         self._r = 0
         self.S = np.empty((0, 0))
         #: Open :meth:`hold` calls (changes that may be undone, see ``KMPBase._snapshot``; they
@@ -142,8 +143,8 @@ class SymmetricInverse:
 
     @property
     def U(self) -> FloatArray:
-        """The deferred term's factor, a view ``(m, r)`` (rows strided by the buffer's width)."""
-        return self._Ubuf[: self._m, : self._r]
+        """The deferred term's factor, a view ``(m, r)`` (the transpose of a row-major block)."""
+        return self._Ubuf[: self._r, : self._m].T
 
     def hold(self) -> InverseState:
         """Hold folding off until :meth:`release`, and return the state :meth:`restore` brings
@@ -194,13 +195,13 @@ class SymmetricInverse:
 
     def _reserve(self, rows: int, cols: int) -> None:
         """Room in ``U``'s buffer for ``rows`` rows and ``cols`` columns (a copy when it grows)."""
-        R, C = self._Ubuf.shape
+        C, R = self._Ubuf.shape  # (columns of U, rows of U)
         if rows <= R and cols <= C:
             return
         # Columns for the rank a fold is due at (at most 256 more) and geometric growth beyond.
         width = max(cols, 2 * C, min(self.max_rank, 256) + 16)
-        buf = np.empty((max(rows, R, self._buf.shape[0]), width))
-        buf[: self._m, : self._r] = self.U
+        buf = np.empty((width, max(rows, R, self._buf.shape[0])))
+        buf[: self._r, : self._m] = self._Ubuf[: self._r, : self._m]
         self._Ubuf = buf
 
     @property
@@ -244,10 +245,12 @@ class SymmetricInverse:
         """``W (kq[q] (x) I_D)`` for every row of kq, as an array ``(Q, D, m)``."""
         out = self.dot_kron_B(kq, D)
         if self.rank:
-            U, Q, r = self.U, kq.shape[0], self.rank
-            # (k (x) I)^T U as (Q, D, r): one product per dimension d with rows d::D of U.
-            KU = np.matmul(kq[None], U.reshape(-1, D, r).transpose(1, 0, 2)).transpose(1, 0, 2)
-            out += (U @ (self.S @ KU.reshape(Q * D, r).T)).T.reshape(Q, D, -1)
+            Q, r = kq.shape[0], self.rank
+            UT = self._Ubuf[:r, : self._m]
+            # (k (x) I)^T U as (Q, D, r): rows (i, d) of U are UT[:, i D + d], so one product
+            # kq @ UT[c].reshape(n, D) per column c of U (all in one batched matmul).
+            KU = (kq @ UT.reshape(r, -1, D)).transpose(1, 2, 0)
+            out += ((KU.reshape(Q * D, r) @ self.S) @ UT).reshape(Q, D, -1)
         return out
 
     def dot_kron_B(self, kq: FloatArray, D: int) -> FloatArray:
@@ -300,7 +303,7 @@ class SymmetricInverse:
         self.version = next(_versions)
         m, r, k = self._m, self._r, U.shape[1]
         self._reserve(m, r + k)
-        self._Ubuf[:m, r : r + k] = U
+        self._Ubuf[r : r + k, :m] = U.T
         self._r = r + k
         self.S = _blockdiag(self.S, S)
         return self._fold_if_due()
@@ -386,13 +389,13 @@ class SymmetricInverse:
             self._Ubuf = self._Ubuf.copy()  # (likewise: the rows written now are a held state's)
         self._reserve(m2, r + D if coupled else r)
         Ub = self._Ubuf
-        Ub[m:m2, :r] = 0.0  # the new point's rows of the earlier terms
+        Ub[:r, m:m2] = 0.0  # the new point's rows of the earlier terms
         self._m = m2
         if not coupled:
             return False, True
         # The deferred term (v G v^T or u G u^T): U and S gain D columns (written in place).
-        Ub[:m, r : r + D] = u
-        Ub[m:m2, r : r + D] = -np.eye(D) if deferred else 0.0
+        Ub[r : r + D, :m] = u.T
+        Ub[r : r + D, m:m2] = -np.eye(D) if deferred else 0.0
         self._r = r + D
         self.S = _blockdiag(self.S, Gamma_inv)
         return self._fold_if_due(), not deferred

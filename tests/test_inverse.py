@@ -64,7 +64,7 @@ def test_deferred_factor_written_in_place_and_sized_by_its_rank() -> None:
         E = np.kron(k.T, np.eye(D))  # k (x) I_D, (m, D)
         np.testing.assert_allclose(W.dot_kron(k, D)[0].T, dense @ E, rtol=1e-12, atol=1e-10)
     assert W.rank == 12 * D  # every step added D columns
-    assert W._Ubuf.shape[1] <= 512
+    assert W._Ubuf.shape[0] <= 512
 
 
 def _dense_append(dense: np.ndarray, u: np.ndarray, G: np.ndarray) -> np.ndarray:
