@@ -67,6 +67,11 @@ COV_ERROR_TOL = 1e-12
 STIFF_SHARE = 16.0
 MAX_STIFF = 8
 
+#: The bound's terms evaluated exactly (not through ``trace(P_i)``): those whose trace form is
+#: past ``COV_ERROR_TOL / EXACT_SHARE``, unless more than :data:`MAX_EXACT` (then all).
+EXACT_SHARE = 1e3
+MAX_EXACT = 64
+
 #: Covariance of a desired point when none is given: the paper's choice for exact adaptation.
 DEFAULT_SIGMA_BAR = 1e-9
 
@@ -125,6 +130,24 @@ def spd_inverse(M: FloatArray) -> FloatArray:
     # The upper triangle of the Fortran view is the lower triangle of M.
     _symmetrize_lower_to_upper(M)
     return M
+
+
+def error_terms(R: FloatArray, P: FloatArray, trP: FloatArray) -> FloatArray:
+    """Per point, bounds ``>= R_qbi^T P_i R_qbi`` for residual rows ``R`` ``(q, b, n, D)``.
+
+    ``trace(P_i) |R_qbi|^2`` (``trP = trace(P_i)``, ``(n,)``; ``P_i`` positive semi-definite, so
+    it bounds the form), replaced by the form itself where it is not negligible (past
+    ``COV_ERROR_TOL /`` :data:`EXACT_SHARE`: the few stiff points a set has; every point when
+    more than :data:`MAX_EXACT` are). Returns ``(q, b, n)``; NaN where ``P_i`` is.
+    """
+    terms = (R * R).sum(axis=3) * trP
+    big = np.flatnonzero((terms > COV_ERROR_TOL / EXACT_SHARE).any(axis=(0, 1)))
+    if big.size > MAX_EXACT:
+        big = np.arange(R.shape[2])
+    if big.size:
+        Rb = R[:, :, big]
+        terms[:, :, big] = np.einsum("qbsa,sac,qbsc->qbs", Rb, P[big], Rb)
+    return terms
 
 
 def _extra_steps(residual: float) -> int:
@@ -835,7 +858,8 @@ class KMPBase(OnReference):
         # (one pass over W), at most two; decided per query, so a result does not depend on the
         # batch.
         P = self._set.precision / lam  # NaN where a covariance is singular: refine
-        trP = np.repeat(np.einsum("iaa->i", P), D)  # per column (i, a) of R
+        trP_i = np.einsum("iaa->i", P)
+        trP = np.repeat(trP_i, D)  # per column (i, a) of R
         ill = np.arange(Q)
         corrected, steps = False, 0
         while True:
@@ -846,9 +870,7 @@ class KMPBase(OnReference):
             ill = ill[~(((Rr * Rr) @ trP).reshape(-1, D).max(axis=1) <= COV_ERROR_TOL)]
             if not ill.size:
                 break
-            Ri = R.reshape(Q, D, n, D)[ill]
-            RR = (Ri[..., :, None] * Ri[..., None, :]).reshape(*Ri.shape[:3], D * D)
-            terms = np.einsum("qbix,ix->qbi", RR, P.reshape(n, D * D))  # R_qbi^T P_i R_qbi
+            terms = error_terms(R.reshape(Q, D, n, D)[ill], P, trP_i)
             keep = ~(terms.sum(axis=2).max(axis=1) <= COV_ERROR_TOL)
             ill, terms = ill[keep], terms[keep]
             if not ill.size:

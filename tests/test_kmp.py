@@ -468,6 +468,27 @@ def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
     assert all(w.rank <= max_rank for lm in m.models for w in (lm._Wm, lm._Wc))
 
 
+def test_error_terms_bound_the_quadratic_forms() -> None:
+    """ikmp.kmp.error_terms: every term bounds R^T P R from above, equals it at the points that
+    matter, and is NaN where P is."""
+    from ikmp.kmp import COV_ERROR_TOL, EXACT_SHARE, MAX_EXACT, error_terms
+
+    rng = np.random.default_rng(4)
+    Q, D, n = 3, 3, 200
+    A = rng.standard_normal((n, D, D))
+    P = A @ A.transpose(0, 2, 1) * rng.uniform(1.0, 1e9, n)[:, None, None]
+    R = rng.standard_normal((Q, D, n, D)) * 1e-14
+    R[:, :, :5] *= 1e5  # a few points that matter
+    exact = np.einsum("qbia,iac,qbic->qbi", R, P, R)
+    terms = error_terms(R, P, np.einsum("iaa->i", P))
+    assert np.all(terms >= exact * (1 - 1e-12))
+    big = (terms > COV_ERROR_TOL / EXACT_SHARE).any(axis=(0, 1))
+    assert 5 <= big.sum() <= MAX_EXACT
+    assert_allclose(terms[:, :, big], exact[:, :, big], rtol=1e-12)
+    P[7] = np.nan
+    assert np.isnan(error_terms(R, P, np.einsum("iaa->i", P))[:, :, 7]).all()
+
+
 def _stiff_local_model() -> tuple[ikmp.InstantKMP, np.ndarray, float]:
     """A mixture's local model (the core benchmark's first quarter at N = 1000) and queries."""
     from ikmp.bench.core import HYPER, _query, core_reference
