@@ -140,7 +140,8 @@ def error_terms(R: FloatArray, P: FloatArray, trP: FloatArray) -> FloatArray:
     ``COV_ERROR_TOL /`` :data:`EXACT_SHARE`: the few stiff points a set has; every point when
     more than :data:`MAX_EXACT` are). Returns ``(q, b, n)``; NaN where ``P_i`` is.
     """
-    terms = (R * R).sum(axis=3) * trP
+    terms = ((R * R) @ np.ones(R.shape[3])) * trP  # (a product: a sum over a short last axis
+    # is several times slower)
     big = np.flatnonzero((terms > COV_ERROR_TOL / EXACT_SHARE).any(axis=(0, 1)))
     if big.size > MAX_EXACT:
         big = np.arange(R.shape[2])
@@ -920,11 +921,13 @@ class KMPBase(OnReference):
         Q = T.shape[0] // D
         R4, T4 = R.reshape(Q, D, n, D), T.reshape(Q, D, n, D)
         # dT[q, b, s, :] = R[q, b, s, :] M_ss^-1 where query q picked s, else exactly 0
-        dT = np.einsum("qbsa,sac->qbsc", R4[ill][:, :, slots], Minv) * pick[:, None, slots, None]
-        for q, d in zip(ill, dT, strict=True):
+        dT = np.matmul(R4[ill][:, :, slots, None, :], Minv)[..., 0, :]
+        dT *= pick[:, None, slots, None]
+        Ks = K[slots].T  # (n, S)
+        for q, d in zip(ill, dT, strict=True):  # d: [b, s, a]
             T4[q][:, slots] += d
-            R4[q] -= np.einsum("si,bsa->bia", K[slots], d)
-            R4[q][:, slots] -= lam * np.einsum("bsa,sac->bsc", d, sigma)
+            R4[q] -= Ks @ d  # [b, i, a] = sum_s K[s, i] d[b, s, a]
+            R4[q][:, slots] -= lam * np.matmul(d[:, :, None, :], sigma)[:, :, 0, :]
         return True
 
 
