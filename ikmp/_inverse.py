@@ -92,9 +92,48 @@ def slack_points(n: int) -> int:
     return int(min(MAX_SLACK_POINTS, max(4, math.ceil(math.sqrt(n)))))
 
 
+#: Size of a transparent huge page (Linux x86-64 and arm64 with 4 KiB base pages).
+HUGE_PAGE = 2 << 20
+
+#: Buffers from this size on are aligned to huge pages (see :func:`square_buffer`).
+HUGE_FROM = 1 << 18
+
+#: numpy advises huge pages (``MADV_HUGEPAGE``, Linux) for allocations from this size on.
+_NUMPY_HUGE = 4 << 20
+
+
+def buffer(shape: tuple[int, int]) -> FloatArray:
+    """A zero C-contiguous float64 buffer, on whole huge pages when it is large.
+
+    Every product with an inverse or a kernel cache streams through its buffer, and each 4 KiB
+    page it spans costs an address translation (a page walk on a miss; nested, so dearer, in a
+    virtual machine). numpy advises transparent huge pages for allocations from 4 MiB on, but
+    only the 2 MiB-aligned part of an allocation can get them: a mixture's local inverse of
+    5 MB got 2 MiB of them, its kernel cache (0.5 MB) none. From :data:`HUGE_FROM` on, the
+    buffer is a view of a larger numpy allocation (at least 4 MiB: advised) starting on a huge
+    page boundary, so every page it touches can be huge; the allocation's untouched margins
+    (below 2 MiB past the rounded size) take no memory. Elsewhere the advice is ignored and
+    this is an ordinary buffer.
+    """
+    nbytes = shape[0] * shape[1] * 8
+    if nbytes < HUGE_FROM:
+        return np.zeros(shape)
+    rounded = -(-nbytes // HUGE_PAGE) * HUGE_PAGE
+    raw = np.empty(max(rounded + HUGE_PAGE, _NUMPY_HUGE), dtype=np.uint8)
+    start = -raw.__array_interface__["data"][0] % HUGE_PAGE
+    buf = raw[start : start + nbytes].view(np.float64).reshape(shape)
+    buf.fill(0.0)
+    return buf
+
+
+def square_buffer(n: int) -> FloatArray:
+    """A zero ``(n, n)`` :func:`buffer`."""
+    return buffer((n, n))
+
+
 def padded_square(A: FloatArray, cap: int) -> FloatArray:
     """``A`` (square) copied into the top-left of a zero ``(cap, cap)`` buffer."""
-    buf = np.zeros((cap, cap))
+    buf = square_buffer(cap)
     m = A.shape[0]
     buf[:m, :m] = A
     return buf
@@ -200,7 +239,7 @@ class SymmetricInverse:
             return
         # Columns for the rank a fold is due at (at most 256 more) and geometric growth beyond.
         width = max(cols, 2 * C, min(self.max_rank, 256) + 16)
-        buf = np.empty((width, max(rows, R, self._buf.shape[0])))
+        buf = buffer((width, max(rows, R, self._buf.shape[0])))
         buf[: self._r, : self._m] = self._Ubuf[: self._r, : self._m]
         self._Ubuf = buf
 

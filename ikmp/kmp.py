@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
 from ._blas import one_thread, process_threads
-from ._inverse import NotPositiveDefinite, SymmetricInverse
+from ._inverse import NotPositiveDefinite, SymmetricInverse, square_buffer
 from ._validation import FloatArray, as_inputs, as_spd, as_vector, kmp_hyperparameters, positive
 from .kernels import rbf
 from .reference import OnReference, ReferenceTrajectory
@@ -88,7 +88,7 @@ def kmp_matrix(k: FloatArray, sigma: FloatArray, lam: float, slack: int = 0) -> 
     """
     n, D = sigma.shape[0], sigma.shape[1]
     m = n * D
-    buf = np.zeros((m + slack, m + slack))
+    buf = square_buffer(m + slack)
     idx = np.arange(n)
     for a in range(D):
         buf[a:m:D, a:m:D] = k  # K (x) I_D, written through strided views: no temporary
