@@ -76,6 +76,10 @@ def _blockdiag(A: FloatArray, B: FloatArray) -> FloatArray:
     return out
 
 
+#: Eigenvalues of the deferred correction dropped by :meth:`SymmetricInverse.compress`, relative
+#: to its largest (a few units of rounding; 4e-16 left cancelled pairs' residues in tests).
+COMPRESS_TOL = 1e-15
+
 #: Most points of room kept in a buffer (see :func:`slack_points`).
 MAX_SLACK_POINTS = 32
 
@@ -345,14 +349,48 @@ class SymmetricInverse:
         self._Ubuf[r : r + k, :m] = U.T
         self._r = r + k
         self.S = _blockdiag(self.S, S)
-        return self._fold_if_due()
+        return self.fold_if_due()
 
-    def _fold_if_due(self) -> bool:
-        """Fold once the rank passes ``max_rank`` (unless held); True when it folded."""
-        if self.rank > self.max_rank and not self.holds:
-            self.flush()
-            return True
-        return False
+    def fold_if_due(self) -> bool:
+        """Once the rank passes ``max_rank`` (unless held): :meth:`compress`, then fold unless
+        that left at most ``max_rank / 2``. True when it folded (``B`` changed)."""
+        if self.rank <= self.max_rank or self.holds:
+            return False
+        self.compress()
+        if 2 * self.rank <= self.max_rank:
+            return False
+        self.flush()
+        return True
+
+    def compress(self) -> None:
+        """Re-express ``U S U^T`` with as few columns as its numerical rank, in O(m r^2).
+
+        With ``U = Q R`` (Householder QR, LAPACK ``geqrf``) and ``R S R^T = V diag(lam) V^T``,
+        the correction is ``(Q V) diag(lam) (Q V)^T`` (``Q V`` by ``ormqr``, Q never formed).
+        Eigenvalues within :data:`COMPRESS_TOL` of the largest are dropped (rounding: terms that
+        cancel leave such residues). Changes that undo one another (a point added and removed,
+        a replacement restored) leave terms that cancel: a local model's rank-99 correction had
+        3-52 columns left in the core benchmark, so a fold (O(m^2 r), about four times the cost)
+        is that much later.
+        """
+        r, m = self._r, self._m
+        if not r:
+            return
+        self.version = next(_versions)
+        qr, tau, _, info = lapack.dgeqrf(np.asfortranarray(self.U))
+        p = min(m, r)  # reflectors
+        R = np.triu(qr[:p])  # (p, r), U = Q [R; 0]
+        lam, V = np.linalg.eigh(R @ self.S @ R.T)
+        big = np.abs(lam) > COMPRESS_TOL * float(np.abs(lam).max(initial=0.0))
+        k = int(big.sum())
+        C = np.zeros((m, k), order="F")
+        C[: V.shape[0]] = V[:, big]
+        QV, _, info2 = lapack.dormqr("L", "N", qr[:, :p], tau, C, max(1, k) * 64)
+        if info or info2:
+            raise NotPositiveDefinite("the deferred correction's QR failed")  # (not expected)
+        self._Ubuf[:k, :m] = QV.T
+        self._r = k
+        self.S = np.diag(lam[big])
 
     def flush(self, block: int = 512) -> None:
         """Fold the deferred correction into ``B`` (one gemm pass, in row blocks, in place).
@@ -437,7 +475,7 @@ class SymmetricInverse:
         Ub[r : r + D, m:m2] = -np.eye(D) if deferred else 0.0
         self._r = r + D
         self.S = _blockdiag(self.S, Gamma_inv)
-        return self._fold_if_due(), not deferred
+        return self.fold_if_due(), not deferred
 
     def delete(
         self, j: int, D: int, w: FloatArray | None = None, WJJ_inv: FloatArray | None = None

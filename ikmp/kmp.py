@@ -587,8 +587,7 @@ class KMPBase(OnReference):
             W.release()
         folded = False
         for W in {id(self._Wm): self._Wm, id(self._Wc): self._Wc}.values():
-            if W.rank > W.max_rank and not W.holds:  # (an outer snapshot still holds it)
-                W.flush()
+            if W.fold_if_due():  # (not while an outer snapshot still holds it)
                 folded = folded or W is self._Wm
         return folded
 

@@ -159,3 +159,43 @@ def test_buffers_are_zero_and_large_ones_start_on_a_huge_page(shape: tuple[int, 
         % (HUGE_PAGE if shape[0] ** 2 * 8 >= HUGE_FROM else 1)
         == 0
     )
+
+
+def test_compress_keeps_the_inverse_and_drops_what_cancels() -> None:
+    """SymmetricInverse.compress: terms that undo one another leave no columns, the others keep
+    theirs, W is unchanged to rounding; fold_if_due compresses first and folds only when the
+    rank stays past max_rank / 2."""
+    rng = np.random.default_rng(8)
+    m, D = 60, 3
+    A = rng.standard_normal((m, m))
+    A = A @ A.T + m * np.eye(m)
+    W = SymmetricInverse(padded_square(A, m + 6), m=m, max_rank=10**6)
+    dense = A.copy()
+    kept = []
+    for _ in range(6):
+        U = rng.standard_normal((m, D))
+        S = np.diag(rng.uniform(0.5, 2.0, D))
+        W.add(U, S)
+        W.add(U, -S)  # undone
+        V = rng.standard_normal((m, 1))
+        W.add(V, np.eye(1))
+        kept.append(V)
+        dense = dense + V @ V.T
+    assert W.rank == 6 * (2 * D + 1)
+    version = W.version
+    W.compress()
+    assert W.rank == 6 and W.version != version
+    assert_allclose(W.dot(np.eye(m)), dense, rtol=0, atol=1e-12 * np.abs(dense).max())
+    assert_array_equal(W.B, A)  # B untouched
+    # fold_if_due: past max_rank, compressed below half: no fold
+    W.max_rank = 16
+    for _ in range(3):
+        U = rng.standard_normal((m, D))
+        W.add(U, np.eye(D))  # fold_if_due runs inside add
+        W.add(U, -np.eye(D))
+    assert W.rank <= 12 and not W.fold_if_due()
+    assert_array_equal(W.B, A)
+    # genuine rank: compressed, still past half, folded
+    W.add(rng.standard_normal((m, 12)), np.eye(12))
+    assert W.rank == 0
+    assert not np.array_equal(W.B, A)

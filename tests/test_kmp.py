@@ -450,7 +450,7 @@ def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
     from ikmp._inverse import SymmetricInverse
 
     held: list[int] = []
-    orig = SymmetricInverse._fold_if_due  # every deferred term (add, append) passes here
+    orig = SymmetricInverse.fold_if_due  # every deferred term (add, append) passes here
 
     def spy(self):  # type: ignore[no-untyped-def]
         out = orig(self)
@@ -458,7 +458,7 @@ def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
             held.append(self.rank)
         return out
 
-    monkeypatch.setattr(SymmetricInverse, "_fold_if_due", spy)
+    monkeypatch.setattr(SymmetricInverse, "fold_if_due", spy)
     with pytest.raises(ValueError, match="ill-conditioned"):
         m.add_via_point(t[3] + 1e-8, [5.0, 5.0], 1e-12 * np.eye(2))
     _assert_same(_state(m, q), before)
