@@ -183,6 +183,8 @@ class SymmetricInverse:
         #: right of ``B``): then :meth:`append` defers its border with the rest of eq. (15)
         #: instead of writing a column into every row of ``B``.
         self._strip_zero = not buf[: self._m, self._m :].any()
+        #: Rank past which :meth:`fold_if_due` compresses next (None: ``max_rank / 2``).
+        self._compress_at: int | None = None
 
     @property
     def U(self) -> FloatArray:
@@ -352,12 +354,19 @@ class SymmetricInverse:
         return self.fold_if_due()
 
     def fold_if_due(self) -> bool:
-        """Once the rank passes ``max_rank`` (unless held): :meth:`compress`, then fold unless
-        that left at most ``max_rank / 2``. True when it folded (``B`` changed)."""
-        if self.rank <= self.max_rank or self.holds:
+        """Compress the deferred correction once its rank passes ``max_rank / 2`` (unless held),
+        and fold it when that leaves more than ``max_rank / 2``; after a compression to rank
+        ``k`` the next is due past ``k + max_rank / 2`` (at most ``max_rank``). A compression
+        costs O(m r^2), so compressing at half the rank a fold is due at costs a quarter as much,
+        twice as often. True when it folded (``B`` changed)."""
+        half = self.max_rank // 2
+        due = half if self._compress_at is None else self._compress_at
+        if self.rank <= due or self.holds:
             return False
-        self.compress()
-        if 2 * self.rank <= self.max_rank:
+        if half:  # (max_rank 0 or 1: fold every update)
+            self.compress()
+        if half and self.rank <= half:
+            self._compress_at = min(self.max_rank, self.rank + half)
             return False
         self.flush()
         return True
@@ -420,6 +429,7 @@ class SymmetricInverse:
                     rows[...] = out.T
         self._r = 0
         self.S = np.empty((0, 0))
+        self._compress_at = None
 
     def append(self, u: FloatArray, Gamma_inv: FloatArray) -> tuple[bool, bool]:
         """Eq. (15): border ``W`` with ``D`` rows and columns, in place.

@@ -340,8 +340,10 @@ class InstantKMP(KMPBase):
     residual_floor : float
         ... and above this absolute floor.
     max_rank : int
-        Rank of the deferred correction folded into the dense inverse (every ``max_rank / 2D``
-        replacements).
+        Bound on the rank of the deferred correction: past ``max_rank / 2`` it is compressed
+        to its numerical rank (changes that undo one another cancel) and folded into the dense
+        inverse when more than ``max_rank / 2`` remains (every ``max_rank / 4D`` replacements
+        that do not cancel); see :meth:`ikmp._inverse.SymmetricInverse.fold_if_due`.
     """
 
     def __init__(

@@ -462,7 +462,8 @@ def test_mixture_failed_add_with_a_fold_due_restores_bit_exactly(
     with pytest.raises(ValueError, match="ill-conditioned"):
         m.add_via_point(t[3] + 1e-8, [5.0, 5.0], 1e-12 * np.eye(2))
     _assert_same(_state(m, q), before)
-    assert held and max(held) > max_rank, held  # some local model took it and held a fold
+    # some local model took it and held a compression (due past max_rank / 2) or a fold
+    assert held and max(held) > max_rank // 2, held
     assert [w.rank for lm in m.models for w in (lm._Wm, lm._Wc)] == ranks
     m.add_via_point(4.0, [1.0, 1.0], 1e-6 * np.eye(2))  # folds now, and stays exact
     assert all(w.rank <= max_rank for lm in m.models for w in (lm._Wm, lm._Wc))
