@@ -853,10 +853,10 @@ class KMPBase(OnReference):
         self._cov_residual = max(self._cov_residual, _relative(R, kq))  # max|k*^T| = max|kq|
         # After the correction below, the error of query q's quadratic form is exactly
         # R_q^T M^-1 R_q, and since K (x) I is positive semi-definite, M >= lambda blockdiag(Sigma):
-        # the error is at most sum_i R_qi^T (lambda Sigma_i)^-1 R_qi, O(n D^3) to evaluate. A
-        # query whose bound is past COV_ERROR_TOL (an ill-conditioned set) takes a refinement step
-        # (one pass over W), at most two; decided per query, so a result does not depend on the
-        # batch.
+        # the error is at most sum_i R_qi^T (lambda Sigma_i)^-1 R_qi (error_terms). A query whose
+        # bound is past COV_ERROR_TOL first has the points that dominate it corrected (no pass
+        # over W), then takes a refinement step (one pass over W) while it stays past, at most
+        # two; decided per query, so a result does not depend on the batch.
         P = self._set.precision / lam  # NaN where a covariance is singular: refine
         trP_i = np.einsum("iaa->i", P)
         trP = np.repeat(trP_i, D)  # per column (i, a) of R
@@ -866,7 +866,7 @@ class KMPBase(OnReference):
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
             Rr = R if ill.size == Q else R[rows]
             # First the looser sum_i trace(P_i) |R_qi|^2 (a few flops a value), then the bound
-            # itself for the queries that one does not clear.
+            # point by point for the queries that one does not clear.
             ill = ill[~(((Rr * Rr) @ trP).reshape(-1, D).max(axis=1) <= COV_ERROR_TOL)]
             if not ill.size:
                 break
