@@ -379,11 +379,13 @@ class SymmetricInverse:
         Eigenvalues within :data:`COMPRESS_TOL` of the largest are dropped (rounding: terms that
         cancel leave such residues). Changes that undo one another (a point added and removed,
         a replacement restored) leave terms that cancel: a local model's rank-99 correction had
-        3-52 columns left in the core benchmark, so a fold (O(m^2 r), about four times the cost)
-        is that much later.
+        3-52 columns left in the core benchmark, so a fold (O(m^2 r), ``m / r`` times the cost)
+        is that much later. (Terms that cancel entirely leave their rounding, which this keeps:
+        no cheap bound tells it from a small genuine term.) Nothing is done while held (a held
+        state shares ``U``'s buffer).
         """
         r, m = self._r, self._m
-        if not r:
+        if not r or self.holds:
             return
         self.version = next(_versions)
         qr, tau, _, info = lapack.dgeqrf(np.asfortranarray(self.U))
