@@ -133,6 +133,8 @@ def _run_core(a: argparse.Namespace, progress: bool) -> tuple[dict, str]:
             repeats=a.repeats or 5,
             task_repeats=7,
             progress=progress,
+            # Medians of 5 samples per cell moved by up to one between runs on 2 cores.
+            mixture_repeats=a.repeats or 15,
         )
     return res, core.markdown(res)
 

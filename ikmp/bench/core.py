@@ -367,11 +367,13 @@ def run(
     repeats: int,
     task_repeats: int,
     progress: bool = True,
+    mixture_repeats: int | None = None,
 ) -> dict[str, Any]:
-    """The whole core benchmark."""
+    """The whole core benchmark (``mixture_repeats``: slots of the mixture benchmark, default
+    ``repeats``)."""
     all_n = sorted(set(ns) | {mixture_n})
     sweep = replace_sweep(all_n, repeats, progress)
-    mixture = mixture_bench(mixture_n, repeats)
+    mixture = mixture_bench(mixture_n, mixture_repeats or repeats)
     move = move_bench(move_n, repeats)
     writing = tasks.run_task(
         "writing", tasks.writing_settings(), tasks.TABLE_I_METHODS, task_repeats, progress
@@ -518,12 +520,14 @@ def markdown(res: dict[str, Any], writing: bool = True) -> str:
             "-",
         ]
     )
+    n_cell = mx["iKMP_" + _mixture_key("replace", MIXTURE_OFFSETS[0], "warm")]["n"]
     lines += [
         "",
-        f"MiKMP (M=4) against iKMP adding a via-point at N={mx['N']} (+ first prediction). "
-        "Offset: the desired mean's distance from the reference mean, in units of the "
-        "trajectory's extent. Evicted: each timing after the same cache eviction; warm: right "
-        "after the same update. Refits during timing "
+        f"MiKMP (M=4) against iKMP adding a via-point at N={mx['N']} (+ first prediction), "
+        f"medians [quartiles] of {n_cell} samples per cell. Offset: the desired mean's "
+        "distance from the reference mean, in units of the trajectory's extent. Evicted: each "
+        "timing after the same cache eviction; warm: right after the same update. Refits "
+        "during timing "
         f"{mx['refits_during_timing'][0]}/{mx['refits_during_timing'][1]}:",
         "",
         md_table(
