@@ -245,7 +245,9 @@ class SymmetricInverse:
             return
         # Columns for the rank a fold is due at (at most 256 more) and geometric growth beyond.
         width = max(cols, 2 * C, min(self.max_rank, 256) + 16)
-        buf = buffer((width, max(rows, R, self._buf.shape[0])))
+        # (not a huge-page buffer: U is read r values a row, and the first update of a new model
+        # would pay the fault of a fresh huge page)
+        buf = np.empty((width, max(rows, R, self._buf.shape[0])))
         buf[: self._r, : self._m] = self._Ubuf[: self._r, : self._m]
         self._Ubuf = buf
 
