@@ -106,33 +106,28 @@ HUGE_FROM = 1 << 18
 _NUMPY_HUGE = 4 << 20
 
 
-def buffer(shape: tuple[int, int]) -> FloatArray:
-    """A zero C-contiguous float64 buffer, on whole huge pages when it is large.
+def square_buffer(n: int) -> FloatArray:
+    """A zero C-contiguous ``(n, n)`` float64 buffer, on whole huge pages when it is large.
 
     Every product with an inverse or a kernel cache streams through its buffer, and each 4 KiB
     page it spans costs an address translation (a page walk on a miss; nested, so dearer, in a
     virtual machine). numpy advises transparent huge pages for allocations from 4 MiB on, but
-    only the 2 MiB-aligned part of an allocation can get them: a mixture's local inverse of
-    5 MB got 2 MiB of them, its kernel cache (0.5 MB) none. From :data:`HUGE_FROM` on, the
+    only the whole 2 MiB-aligned pages inside an allocation can get them: part of a mixture's
+    local inverse of 5 MB, none of its kernel cache (0.5 MB). From :data:`HUGE_FROM` on, the
     buffer is a view of a larger numpy allocation (at least 4 MiB: advised) starting on a huge
     page boundary, so every page it touches can be huge; the allocation's untouched margins
     (below 2 MiB past the rounded size) take no memory. Elsewhere the advice is ignored and
     this is an ordinary buffer.
     """
-    nbytes = shape[0] * shape[1] * 8
+    nbytes = n * n * 8
     if nbytes < HUGE_FROM:
-        return np.zeros(shape)
+        return np.zeros((n, n))
     rounded = -(-nbytes // HUGE_PAGE) * HUGE_PAGE
     raw = np.empty(max(rounded + HUGE_PAGE, _NUMPY_HUGE), dtype=np.uint8)
     start = -raw.__array_interface__["data"][0] % HUGE_PAGE
-    buf = raw[start : start + nbytes].view(np.float64).reshape(shape)
+    buf = raw[start : start + nbytes].view(np.float64).reshape(n, n)
     buf.fill(0.0)
     return buf
-
-
-def square_buffer(n: int) -> FloatArray:
-    """A zero ``(n, n)`` :func:`buffer`."""
-    return buffer((n, n))
 
 
 def padded_square(A: FloatArray, cap: int) -> FloatArray:
@@ -216,9 +211,9 @@ class SymmetricInverse:
             if buf is self._buf:  # (a buffer regrown since then left this one untouched)
                 _swap_blocks(buf[:m, :m], slice(j0, j0 + D), slice(l0, l0 + D))
         del self.swaps[n_swaps:]
-        if zero:  # a border written since (after a deletion) lies in the held strip
-            self._buf[: self._m, self._m :] = 0.0
-        self._strip_zero = zero
+        self._strip_zero = False  # (a border written since, after a deletion, lies in it)
+        if zero:
+            self._clear_strip()
         self.holds -= 1
         self._held.pop()
 
@@ -380,11 +375,11 @@ class SymmetricInverse:
         the correction is ``(Q V) diag(lam) (Q V)^T`` (``Q V`` by ``ormqr``, Q never formed).
         Eigenvalues within :data:`COMPRESS_TOL` of the largest are dropped (rounding: terms that
         cancel leave such residues). Changes that undo one another (a point added and removed,
-        a replacement restored) leave terms that cancel: a local model's rank-99 correction had
-        3-52 columns left in the core benchmark, so a fold (O(m^2 r), ``m / r`` times the cost)
-        is that much later. (Terms that cancel entirely leave their rounding, which this keeps:
-        no cheap bound tells it from a small genuine term.) Nothing is done while held (a held
-        state shares ``U``'s buffer).
+        a replacement restored) leave terms that cancel, so in a stream of such changes the
+        correction keeps a small part of its columns and a fold (O(m^2 r), ``m / r`` times the
+        cost) comes that much later. (Terms that cancel entirely leave their rounding, which
+        this keeps: no cheap bound tells it from a small genuine term.) Nothing is done while
+        held (a held state shares ``U``'s buffer).
         """
         r, m = self._r, self._m
         if not r or self.holds:

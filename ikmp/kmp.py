@@ -140,8 +140,7 @@ def error_terms(R: FloatArray, P: FloatArray, trP: FloatArray) -> FloatArray:
     ``COV_ERROR_TOL /`` :data:`EXACT_SHARE`: the few stiff points a set has; every point when
     more than :data:`MAX_EXACT` are). Returns ``(q, b, n)``; NaN where ``P_i`` is.
     """
-    terms = ((R * R) @ np.ones(R.shape[3])) * trP  # (a product: a sum over a short last axis
-    # is several times slower)
+    terms = ((R * R) @ np.ones(R.shape[3])) * trP  # (a product: faster than a short-axis sum)
     big = np.flatnonzero((terms > COV_ERROR_TOL / EXACT_SHARE).any(axis=(0, 1)))
     if big.size > MAX_EXACT:
         big = np.arange(R.shape[2])
@@ -662,24 +661,21 @@ class KMPBase(OnReference):
             raise ill_conditioned(exc) from None
 
     # ------------------------------------------------------------------ exact products
-    def _matvec(self, lam: float, X: FloatArray, absolute: bool = False) -> FloatArray:
+    def _matvec(self, lam: float, X: FloatArray) -> FloatArray:
         """``(K + lambda Sigma) X`` from the kernel cache, for X of shape (n D,) or (n D, m).
 
-        O(n^2 D m); the dense ``(n D)^2`` matrix is never formed. ``absolute``: ``|M| |X|``
-        instead (the kernel is non-negative, so ``|K| = K``).
+        O(n^2 D m); the dense ``(n D)^2`` matrix is never formed.
         """
         n, D = self._set.n, self.output_dim
         Xr = X.reshape(n, D, -1)
         sigma = self._set.sigma
-        if absolute:
-            Xr, sigma = np.abs(Xr), np.abs(sigma)
         out = (self._K @ Xr.reshape(n, -1)).reshape(Xr.shape)
         out += lam * np.matmul(sigma, Xr)
         return out.reshape(X.shape)
 
     def _matvec_both(self, lam: float, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``(K + lambda Sigma) x`` and ``|K + lambda Sigma| |x|`` for x of shape (n D,), reading
-        the kernel cache once (as :meth:`_matvec` twice)."""
+        the kernel cache once (the kernel is non-negative, so ``|K| = K``)."""
         n, D = self._set.n, self.output_dim
         X = x.reshape(n, D)
         XX = np.concatenate([X, np.abs(X)], axis=1)  # (n, 2 D)
@@ -865,8 +861,8 @@ class KMPBase(OnReference):
         while True:
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
             Rr = R if ill.size == Q else R[rows]
-            # First the looser sum_i trace(P_i) |R_qi|^2 (a few flops a value), then the bound
-            # point by point for the queries that one does not clear.
+            # First the looser sum_i trace(P_i) |R_qi|^2 in one product (most queries stop
+            # here), then the bound point by point for the queries that one does not clear.
             ill = ill[~(((Rr * Rr) @ trP).reshape(-1, D).max(axis=1) <= COV_ERROR_TOL)]
             if not ill.size:
                 break

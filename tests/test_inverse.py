@@ -141,24 +141,20 @@ def test_appends_defer_their_border_while_the_strip_is_zero() -> None:
     assert deferred > 50 and bordered > 10, (deferred, bordered)
 
 
-@pytest.mark.parametrize("shape", [(10, 10), (266, 266), (112, 798), (798, 798)])
-def test_buffers_are_zero_and_large_ones_start_on_a_huge_page(shape: tuple[int, int]) -> None:
-    """ikmp._inverse.buffer: zero, C-contiguous, writable; from HUGE_FROM on it starts on a
-    huge-page boundary (so every page it touches can be a huge one)."""
-    from ikmp._inverse import HUGE_FROM, HUGE_PAGE, buffer
+@pytest.mark.parametrize("n", [10, 266, 400, 798])
+def test_buffers_are_zero_and_large_ones_start_on_a_huge_page(n: int) -> None:
+    """ikmp._inverse.square_buffer: zero, C-contiguous, writable; from HUGE_FROM on it starts on
+    a huge-page boundary (so every page it touches can be a huge one), as padded_square's."""
+    from ikmp._inverse import HUGE_FROM, HUGE_PAGE, square_buffer
 
-    buf = buffer(shape)
-    assert buf.shape == shape and buf.dtype == np.float64
+    buf = square_buffer(n)
+    assert buf.shape == (n, n) and buf.dtype == np.float64
     assert buf.flags.c_contiguous and buf.flags.writeable
     assert not buf.any()
-    if buf.nbytes >= HUGE_FROM:
-        assert buf.__array_interface__["data"][0] % HUGE_PAGE == 0
+    align = HUGE_PAGE if buf.nbytes >= HUGE_FROM else 1
+    assert buf.__array_interface__["data"][0] % align == 0
     buf[-1, -1] = 1.0  # the whole buffer is usable
-    assert (
-        padded_square(np.ones((3, 3)), shape[0]).__array_interface__["data"][0]
-        % (HUGE_PAGE if shape[0] ** 2 * 8 >= HUGE_FROM else 1)
-        == 0
-    )
+    assert padded_square(np.ones((3, 3)), n).__array_interface__["data"][0] % align == 0
 
 
 def test_compress_keeps_the_inverse_and_drops_what_cancels() -> None:
