@@ -46,6 +46,11 @@ def test_core_quick(capsys, tmp_path):
         # iKMP and the independent Cholesky refit predict the same trajectory.
         assert row["iKMP_vs_refit_max_mean_diff"] < 1e-6
     _finite_stats(data["move"]["iKMP_move"])
+    fixed = data["mixture_fixed_cost"]
+    assert fixed["N"] == 40
+    for key in ("iKMP_append_0.01_evicted", "MiKMP_append_0.01_warm"):
+        _finite_stats(fixed[key])
+    assert "The same cells at N=40 (local models of 10 points" in out
     mem = data["memory"]
     assert len(mem["updates"]) == 2
     assert all(u["peak_bytes"] > 0.9 * mem["dense_matrix_bytes"] for u in mem["updates"])

@@ -200,6 +200,11 @@ def _replay(log: list[tuple[SymmetricInverse, str, Any]]) -> None:
             W.rdot(np.ones((arg[0], W.size)))
 
 
+#: Size at which :func:`mixture_bench` is repeated by :func:`run`: local models of 10 points,
+#: whose products cost next to nothing, so what is left is the fixed cost of an update (array
+#: operations whatever the size), which the mixture pays in each local model.
+FIXED_N = 40
+
 #: Sizes of the mixture benchmark's adaptations: the desired mean's distance from the reference
 #: mean, in units of the trajectory's extent (a nudge; a change a user drags or a task asks for).
 MIXTURE_OFFSETS = (0.01, 0.1)
@@ -209,7 +214,7 @@ def _mixture_key(kind: str, offset: float, cache: str) -> str:
     return f"{kind}_{offset:g}_{cache}"
 
 
-def mixture_bench(n: int, repeats: int) -> dict[str, Any]:
+def mixture_bench(n: int, repeats: int, evict_n: int | None = None) -> dict[str, Any]:
     """MiKMP (M = 4) against iKMP adding a via-point (+ first prediction), both kinds of eq. (5).
 
     At a reference input (a replacement in iKMP and in one local model, appends in the others)
@@ -219,7 +224,8 @@ def mixture_bench(n: int, repeats: int) -> dict[str, Any]:
     previous one (``warm``). Beside them, the memory passes the replacements made: every product
     with an inverse's dense part that the update and its prediction made (recorded on an
     identical untimed update, :func:`_recorded_passes`), replayed alone after the same eviction:
-    the ratio an implementation with no other cost would reach.
+    the ratio an implementation with no other cost would reach. The eviction streams a buffer
+    sized for N = ``evict_n`` (default ``n``): the same one as a larger run's, for comparison.
     """
     check_memory(6 * dense_bytes(n, D_CORE), f"the mixture benchmark at N={n}")
     ref = core_reference(n)
@@ -228,7 +234,7 @@ def mixture_bench(n: int, repeats: int) -> dict[str, Any]:
     direction = np.ones(D_CORE) / np.sqrt(D_CORE)
     ik = InstantKMP(ref, **HYPER)
     mi = MixtureKMP(ref, n_models=4, **HYPER)
-    big = np.zeros(min(2**25, max(2**20, 5 * dense_bytes(n, D_CORE))))  # <= 256 MiB
+    big = np.zeros(min(2**25, max(2**20, 5 * dense_bytes(evict_n or n, D_CORE))))  # <= 256 MiB
     kinds = ("replace", "append")
     keys = [_mixture_key(k, o, c) for k in kinds for o in MIXTURE_OFFSETS for c in CACHES]
     samples: dict[str, list[float]] = {
@@ -368,12 +374,15 @@ def run(
     task_repeats: int,
     progress: bool = True,
     mixture_repeats: int | None = None,
+    fixed_n: int | None = FIXED_N,
 ) -> dict[str, Any]:
     """The whole core benchmark (``mixture_repeats``: slots of the mixture benchmark, default
-    ``repeats``)."""
+    ``repeats``; ``fixed_n``: the size at which it is repeated to show the fixed cost of an
+    update, None skips it)."""
     all_n = sorted(set(ns) | {mixture_n})
     sweep = replace_sweep(all_n, repeats, progress)
     mixture = mixture_bench(mixture_n, mixture_repeats or repeats)
+    fixed = mixture_bench(fixed_n, mixture_repeats or repeats, mixture_n) if fixed_n else None
     move = move_bench(move_n, repeats)
     writing = tasks.run_task(
         "writing", tasks.writing_settings(), tasks.TABLE_I_METHODS, task_repeats, progress
@@ -436,6 +445,7 @@ def run(
         "bench": "core",
         "replace": sweep,
         "mixture": mixture,
+        "mixture_fixed_cost": fixed,
         "move": move,
         "writing_table_I": writing,
         "memory": memory,
@@ -443,6 +453,33 @@ def run(
         "hyper": HYPER,
         "repeats": repeats,
     }
+
+
+def _fixed_cost_line(fx: dict[str, Any]) -> str:
+    """The mixture benchmark at :data:`FIXED_N` in one sentence: ranges over its four cells."""
+
+    def span(who: str, cache: str) -> str:
+        xs = [
+            fx[f"{who}_{_mixture_key(k, o, cache)}"]["median"]
+            for k in ("replace", "append")
+            for o in fx["offsets"]
+        ]
+        return f"{fmt_time(min(xs))}-{fmt_time(max(xs))}"
+
+    ratios = [
+        fx[f"ratio_{_mixture_key(k, o, c)}"]
+        for k in ("replace", "append")
+        for o in fx["offsets"]
+        for c in CACHES
+    ]
+    return (
+        f"The same cells at N={fx['N']} (local models of {fx['N'] // 4} points, whose products "
+        "cost next to nothing: the fixed cost of an update, paid once by iKMP and by each local "
+        f"model of the mixture), medians: iKMP {span('iKMP', 'evicted')} evicted, "
+        f"{span('iKMP', 'warm')} warm; MiKMP {span('MiKMP', 'evicted')} evicted, "
+        f"{span('MiKMP', 'warm')} warm (iKMP / MiKMP {fmt_ratio(min(ratios))}-"
+        f"{fmt_ratio(max(ratios))})."
+    )
 
 
 def markdown(res: dict[str, Any], writing: bool = True) -> str:
@@ -544,6 +581,9 @@ def markdown(res: dict[str, Any], writing: bool = True) -> str:
             rows,
         ),
     ]
+    fx = res.get("mixture_fixed_cost")
+    if fx:
+        lines += ["", _fixed_cost_line(fx)]
     mv = res["move"]
     lines += [
         "",
