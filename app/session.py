@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 import ikmp
 from ikmp import datasets
+from ikmp.kmp import all_or_nothing
 
 from . import tasks as T
 
@@ -539,10 +540,6 @@ class Session:
                 f"({box} m: its reference and demonstrations, {T.WORKSPACE_MARGIN:g} m around)"
             )
 
-    def _add(self, track: str, s: FloatArray, y: FloatArray) -> int:
-        self._check_workspace(track, y)
-        return self._record(track, s, y, self.models[track].add(s, y))
-
     def _add_many(self, track: str, S: FloatArray, Y: FloatArray) -> list[int]:
         for y in Y:
             self._check_workspace(track, y)
@@ -557,7 +554,10 @@ class Session:
         self.mids[vid] = mid
         return vid
 
-    def _do_add(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
+    def _check_add(self, a: dict[str, Any], vid: int) -> tuple[str, FloatArray, FloatArray]:
+        """Track, input ``s`` and output ``y`` of add action ``a``, whose point would take id
+        ``vid``: every check of :meth:`_do_add` (the time range and the workspace too), without
+        changing anything."""
         track = self._check_track(a.get("track", "main"))
         I, D = self._dims(track)
         s = _floats(a.get("s"), "via-point input s", I)
@@ -567,11 +567,16 @@ class Session:
             lo, hi = float(tr.ref.s[0, 0]), float(tr.ref.s[-1, 0])
             if not lo <= s[0] <= hi:
                 raise ValueError(f"via-point time {s[0]:g} is outside [{lo:g}, {hi:g}] s")
-        if "vid" in a and a["vid"] != self.next_vid:
+        if "vid" in a and a["vid"] != vid:
             raise ValueError(
-                f"via-point id {brief(a['vid'])} does not follow the log (expected {self.next_vid})"
+                f"via-point id {brief(a['vid'])} does not follow the log (expected {vid})"
             )
-        vid = self._add(track, s, y)
+        self._check_workspace(track, y)
+        return track, s, y
+
+    def _do_add(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
+        track, s, y = self._check_add(a, self.next_vid)
+        vid = self._record(track, s, y, self.models[track].add(s, y))
         rec = {"type": "add", "vid": vid, "track": track, "s": s.tolist(), "y": y.tolist()}
         return Change("model", [vid]), [rec]
 
@@ -622,6 +627,14 @@ class Session:
         return Change("model", vids), [{"type": "guidance", "direction": d, "at": t}]
 
     def _do_basket(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
+        """The sub-actions of :meth:`app.tasks.TransportTask.basket_actions`, a clear and desired
+        points, with the points of each track added in one update (``add_via_points``).
+
+        The same as the sub-actions one by one (the same ids in the same order), except that each
+        track's model solves once, after its last point, and that every point is checked (as
+        :meth:`_do_add` does) before anything changes. A refusal leaves the session exactly as
+        it was, its models bit for bit (:func:`ikmp.kmp.all_or_nothing`).
+        """
         if self.task.name != "transport":
             raise ValueError("baskets are part of the transport task")
         task = self.task
@@ -629,24 +642,43 @@ class Session:
         which = a.get("which")
         if not isinstance(which, str) or which not in ("top", "bottom"):
             raise ValueError(f"basket must be 'top' or 'bottom', got {brief(which)}")
-        subs = task.basket_actions(which)
+        clear, *adds = task.basket_actions(which)
+        assert clear == {"type": "clear"} and all(sub["type"] == "add" for sub in adds)
+        # After the clear the points take ids next_vid, next_vid + 1, ... in order, as one by one.
+        points = [self._check_add(sub, self.next_vid + i) for i, sub in enumerate(adds)]
+        by_track: dict[str, list[int]] = {}  # the track's points, indices into points
+        for i, (track, _, _) in enumerate(points):
+            by_track.setdefault(track, []).append(i)
+        mids: dict[str, list[int]] = {}
+
+        def change() -> None:
+            self._do_clear(clear)
+            for track, idx in by_track.items():  # one update per track
+                S = np.array([points[i][1] for i in idx])
+                Y = np.array([points[i][2] for i in idx])
+                mids[track] = self.models[track].add_many(S, Y)
+
         backup = (dict(self.via), dict(self.mids), self.next_vid, self.perturbation)
+        # Every model of the transport task is a KMP model (TrackModel refuses ProMP for it),
+        # which takes snapshots: on a refusal (ValueError) by any track, after the clear or the
+        # other track's points, all_or_nothing restores every model exactly, caches included.
         try:
-            for sub in subs:
-                getattr(self, f"_do_{sub['type']}")(sub)
-        except Exception:
-            # rebuild the previous state exactly
-            self._do_clear({})
-            self.via, self.mids, self.next_vid, self.perturbation = (
-                backup[0],
-                {},
-                backup[2],
-                backup[3],
-            )
-            models, mids = self._build_models(self.task, self.method, self.params, self.via)
-            self._swap_models(models, mids)
+            all_or_nothing([m._base() for m in self.models.values()], change)
+        except ValueError:
+            self.via, self.mids, self.next_vid, self.perturbation = backup
             raise
-        return Change("model"), [{"type": "basket", "which": a["which"]}]
+        except Exception:
+            # Last resort: an error that is not a refusal (e.g. an interrupted update) leaves the
+            # models as far as they got (all_or_nothing restores on refusals only), and only a
+            # rebuild brings back the previous points on consistent models (not bit for bit:
+            # from scratch, not through the updates the points went through).
+            self.via, self.next_vid, self.perturbation = backup[0], backup[2], backup[3]
+            models, new_mids = self._build_models(self.task, self.method, self.params, self.via)
+            self._swap_models(models, new_mids)
+            raise
+        for track, s, y in points:  # ids in the sub-actions' order
+            self._record(track, s, y, mids[track].pop(0))
+        return Change("model"), [{"type": "basket", "which": which}]
 
     def _do_perturb(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
         if self.task.name != "transport":

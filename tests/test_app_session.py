@@ -702,3 +702,180 @@ def test_desired_points_outside_the_workspace_are_refused(task: str) -> None:
     assert len(s.via) == n_via
     for k, p in s.pred.items():
         np.testing.assert_array_equal(p.mean, before[k])
+
+
+# ----------------------------------------------------------------------------- baskets
+def _count_updates(s: Session, monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, str]]:
+    """The (method, track) of every update of a track model of ``s`` from now on."""
+    from app.session import TrackModel
+
+    names = {id(m): name for name, m in s.models.items()}
+    calls: list[tuple[str, str]] = []
+    for meth in ("add", "add_many", "move", "remove", "remove_many"):
+        real = getattr(TrackModel, meth)
+
+        def wrapper(self: TrackModel, *args: object, _real=real, _meth=meth) -> object:
+            calls.append((_meth, names[id(self)]))
+            return _real(self, *args)
+
+        monkeypatch.setattr(TrackModel, meth, wrapper)
+    return calls
+
+
+def _transport_with_history() -> Session:
+    """The transport task after a desired point of the user's and a hand perturbation."""
+    s = Session("transport")
+    t = float(s.pred["right"].S[40, 0])
+    s.apply({"type": "add", "track": "right", "s": [t], "y": s.mean_at("right", t).tolist()})
+    s.apply({"type": "perturb", "delta": [0.0, 0.0, 0.02]})
+    return s
+
+
+def test_a_basket_updates_each_track_once_and_keeps_the_ids_of_its_sub_actions(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """One clear and one add_via_points per track (not one update per point), with the ids,
+    points and log entry of the sub-actions applied one by one."""
+    s, twin = _transport_with_history(), _transport_with_history()
+    calls = _count_updates(s, monkeypatch)
+    s.apply({"type": "basket", "which": "bottom"})
+    once = {(meth, track) for meth in ("remove_many", "add_many") for track in ("right", "left")}
+    assert len(calls) == len(once) and set(calls) == once  # the clear, then one add per track
+    assert {k: v for k, v in s.log[-1].items() if k != "t"} == {"type": "basket", "which": "bottom"}
+    monkeypatch.undo()
+    n_log = len(twin.log)
+    for sub in twin.task.basket_actions("bottom"):  # one by one, as the basket used to
+        twin.apply(sub)
+    assert len(twin.log) == n_log + 7
+    assert list(s.via) == list(twin.via) == list(range(7, 13))
+    assert [s.via[k].track for k in s.via] == ["right", "left"] * 3
+    for k, v in s.via.items():
+        w = twin.via[k]
+        assert v.track == w.track
+        np.testing.assert_array_equal(v.s, w.s)
+        np.testing.assert_array_equal(v.y, w.y)
+    assert s.mids == twin.mids and s.next_vid == twin.next_vid == 13
+    np.testing.assert_array_equal(s.perturbation, np.zeros(3))
+    for k, p in s.pred.items():  # one solve instead of three: the same up to rounding
+        assert_allclose(p.mean, twin.pred[k].mean, rtol=0, atol=1e-9)
+        assert_allclose(p.std, twin.pred[k].std, rtol=0, atol=1e-9)
+
+
+def _snapshot_session(s: Session) -> tuple:
+    return (
+        {k: (v.track, v.s.copy(), v.y.copy()) for k, v in s.via.items()},
+        dict(s.mids),
+        s.next_vid,
+        s.perturbation.copy(),
+        len(s.log),
+        {k: (p.S.copy(), p.mean.copy(), p.std.copy()) for k, p in s.pred.items()},
+    )
+
+
+def _assert_bit_identical(a: tuple, b: tuple) -> None:
+    assert list(a[0]) == list(b[0])  # the same ids in the same order
+    for k, (track, sv, y) in a[0].items():
+        assert b[0][k][0] == track
+        np.testing.assert_array_equal(b[0][k][1], sv)
+        np.testing.assert_array_equal(b[0][k][2], y)
+    assert a[1] == b[1] and a[2] == b[2] and a[4] == b[4]
+    np.testing.assert_array_equal(a[3], b[3])
+    assert list(a[5]) == list(b[5])
+    for k, arrays in a[5].items():
+        for x, y in zip(arrays, b[5][k], strict=True):
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_basket_refused_by_the_second_track_leaves_the_session_bit_identical(
+    when: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The left arm refuses its points (before or after changing its model), once the clear and
+    the right arm's points are done: every model is restored bit for bit, without a rebuild, so
+    the predictions, ids and a later basket are bit-identical to a session that never tried."""
+    from app.session import TrackModel
+
+    s, twin = _transport_with_history(), _transport_with_history()
+    s.refresh()
+    twin.refresh()
+    before = _snapshot_session(s)
+    models = dict(s.models)
+    calls = _count_updates(s, monkeypatch)
+    counted = TrackModel.add_many
+
+    def refusing(self: TrackModel, S: np.ndarray, Y: np.ndarray) -> list[int]:
+        if self is not s.models["left"]:
+            return counted(self, S, Y)
+        if when == "after":
+            counted(self, S, Y)
+        raise ValueError("refused by the left arm")
+
+    monkeypatch.setattr(TrackModel, "add_many", refusing)
+    with pytest.raises(ValueError, match="refused by the left arm"):
+        s.apply({"type": "basket", "which": "bottom"})
+    monkeypatch.undo()
+    assert ("add_many", "right") in calls and ("remove_many", "left") in calls
+    assert s.models == models  # the same model objects: not rebuilt
+    _assert_bit_identical(before, _snapshot_session(s))
+    s.refresh()  # the restored models predict the same bits
+    twin.refresh()
+    _assert_bit_identical(before, _snapshot_session(s))
+    for sess in (s, twin):
+        sess.apply({"type": "basket", "which": "bottom"})
+    _assert_bit_identical(_snapshot_session(twin), _snapshot_session(s))
+
+
+def test_a_basket_point_the_checks_refuse_changes_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every point passes _do_add's checks (time range, workspace) before any model changes."""
+    s = Session("transport")
+    real = T.TransportTask.basket_actions
+    before = _snapshot_session(s)
+    calls = _count_updates(s, monkeypatch)
+    for i, key, value, match in [
+        (5, "s", [1e3], r"via-point time 1000 is outside \[0, "),
+        (6, "y", [1e3, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], "outside the task's workspace"),
+    ]:
+
+        def bad(self: T.TransportTask, which: str, i=i, key=key, value=value) -> list:
+            subs = real(self, which)
+            subs[i] = {**subs[i], key: value}
+            return subs
+
+        monkeypatch.setattr(T.TransportTask, "basket_actions", bad)
+        with pytest.raises(ValueError, match=match):
+            s.apply({"type": "basket", "which": "bottom"})
+        assert calls == []
+        _assert_bit_identical(before, _snapshot_session(s))
+
+
+def test_a_basket_failing_otherwise_rebuilds_the_previous_points(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An error that is not a refusal leaves the models half changed: the last resort rebuilds
+    them with the previous points, ids and perturbation (the same predictions up to rounding)."""
+    from app.session import TrackModel
+
+    s = _transport_with_history()
+    before = _snapshot_session(s)
+    real = TrackModel.add_many
+
+    def crashing(self: TrackModel, S: np.ndarray, Y: np.ndarray) -> list[int]:
+        ids = real(self, S, Y)
+        if self is s.models["left"]:
+            raise RuntimeError("interrupted")
+        return ids
+
+    monkeypatch.setattr(TrackModel, "add_many", crashing)
+    with pytest.raises(RuntimeError, match="interrupted"):
+        s.apply({"type": "basket", "which": "bottom"})
+    monkeypatch.undo()
+    after = _snapshot_session(s)
+    mids, preds = after[1], after[5]  # the rebuilt models' ids; predictions not refreshed yet
+    _assert_bit_identical((*before[:1], mids, *before[2:5], preds), after)
+    assert sorted(mids) == sorted(before[1])
+    s.refresh()
+    for k, (_, mean, std) in before[5].items():
+        assert_allclose(s.pred[k].mean, mean, rtol=0, atol=1e-9)
+        assert_allclose(s.pred[k].std, std, rtol=0, atol=1e-9)
+    s.apply({"type": "basket", "which": "bottom"})
+    assert list(s.via) == list(range(before[2], before[2] + 6))
