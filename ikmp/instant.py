@@ -325,6 +325,14 @@ def kernel_support(k: FloatArray, max_trace: float, lam: float) -> FloatArray:
 #: Bound on the residual a truncated kernel row adds to the inverse (see :func:`kernel_support`).
 TRUNCATION = 1e-13
 
+#: A batch of updates (``add_via_points``, ``remove_via_points``) of more than ``m /
+#: FOLLOWS_PER_RECOMPUTE`` points (``m = n D``, the inverse's size) drops the kept query
+#: products instead of following them through each update: following costs O(Q m) an update
+#: (:func:`appended_products`, :func:`deleted_products`, with a large constant), computing them
+#: afresh at the next prediction O(Q m^2) once. ``python scripts/bench_follow.py`` times both
+#: sides of the threshold (at a plot's Q = 100 queries and the benchmark's Q = 5).
+FOLLOWS_PER_RECOMPUTE = 200
+
 
 class InstantKMP(KMPBase):
     """KMP whose adaptations are incremental block-inverse updates (iKMP, Section III).
@@ -630,6 +638,8 @@ class InstantKMP(KMPBase):
             else:
                 self._add(vid, point)
             return
+        if len(steps) * FOLLOWS_PER_RECOMPUTE > self._Wc.size:
+            self._qps = []  # computed afresh by the next prediction: cheaper than following
         for vid, point in steps:
             plan = self._set.plan_remove(vid) if point is None else self._set.plan_add(vid, point)
             self._update(plan, point, solve=False)

@@ -164,11 +164,18 @@ def _extra_steps(residual: float) -> int:
     return min(10, math.ceil(math.log(1e-16) / math.log(residual)) - 1)
 
 
+@one_thread()
 def all_or_nothing(models: Sequence[Any], change: Callable[[], None]) -> None:
     """Run ``change`` (of ``models``) all or nothing: on a refusal (``ValueError``) every model is
     restored from its snapshot exactly as it was, bit for bit (:meth:`KMPBase._snapshot`; a
     mixture's snapshot is its local models'). Snapshots nest, so ``change`` may run further
-    transactions of the same models."""
+    transactions of the same models.
+
+    Runs with the update thread count (:func:`ikmp._blas.one_thread`), as the models' own
+    operations do: the release compresses or folds what the snapshots held off, small products
+    (a compression's ``eigh`` of ``r x r``, ``r`` ~ 100) that two BLAS threads on 2 cores made
+    erratic (an app basket of the transport task: 83-400 ms, against 76-124 ms with one).
+    """
     snaps = [m._snapshot() for m in models]
     try:
         change()

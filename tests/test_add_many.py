@@ -24,15 +24,25 @@ from numpy.testing import assert_allclose, assert_array_equal
 from test_mixture import P, _checker, _problem
 
 import ikmp
-from ikmp import NotPositiveDefinite
+from ikmp import NotPositiveDefinite, instant
 from ikmp.baselines import NullSpaceKMP, ProMP
 from ikmp.pose import PoseKMP
 
 _one_blas_thread = pytest.fixture(autouse=True)(one_blas_thread)
 
 
+@pytest.fixture(params=["rule", "followed", "afresh"])
+def products(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """How a batch treats the kept query products: by the library's rule (at these sizes it
+    computes them afresh), always followed through each update, always computed afresh."""
+    if request.param != "rule":
+        value = 0 if request.param == "followed" else 10**9
+        monkeypatch.setattr(instant, "FOLLOWS_PER_RECOMPUTE", value)
+    return str(request.param)
+
+
 @pytest.mark.parametrize(("input_dim", "output_dim"), [(1, 2), (7, 3)])
-def test_batches_equal_direct_solve(input_dim: int, output_dim: int) -> None:
+def test_batches_equal_direct_solve(input_dim: int, output_dim: int, products: str) -> None:
     """400 operations, a third of them batches; iKMP and KMP against the direct solve."""
     rng, s, mu, sig, ref = _problem(30, input_dim, output_dim, seed=40 + input_dim)
     truth = Eq5Model(s, mu, sig)
@@ -261,3 +271,34 @@ def test_remove_via_points_bad_ids_change_nothing() -> None:
             assert_array_equal(a, b)
         m.remove_via_points(ids[::-1])
         assert not m.via_points
+
+
+def test_a_long_batch_computes_the_query_products_afresh(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past ``m / FOLLOWS_PER_RECOMPUTE`` points a batch drops the kept products (no update
+    follows them) and the next prediction computes them; a short batch follows them. Both
+    predict as the same points added one at a time."""
+    rng, s, _, _, ref = _problem(150, 1, 3, seed=45)
+    m = 150 * 3
+    short = m // instant.FOLLOWS_PER_RECOMPUTE  # the longest batch that follows
+    assert short >= 2
+    q = np.linspace(s.min(), s.max(), 25)
+    followed: list[int] = []
+    orig = instant.appended_products
+
+    def spy(*a: object, **k: object) -> object:
+        followed.append(1)
+        return orig(*a, **k)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(instant, "appended_products", spy)
+    for k in (short, short + 1, 3 * short + 2):
+        S = rng.uniform(s.min(), s.max(), k)
+        Y = rng.standard_normal((k, 3))
+        model, twin = (ikmp.InstantKMP(ref, **P.kwargs()) for _ in range(2))
+        model.predict(q)  # products kept at q
+        followed.clear()
+        model.add_via_points(S, Y, 1e-6)
+        assert len(followed) == (k if k == short else 0), (k, short, len(followed))
+        for x, y in zip(S, Y, strict=True):
+            twin.add_via_point(x, y, 1e-6)
+        for a, b in zip(model.predict(q), twin.predict(q), strict=True):
+            assert_allclose(a, b, rtol=1e-7, atol=1e-10)

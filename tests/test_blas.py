@@ -111,3 +111,24 @@ def test_set_update_threads_rejects_bad_values(bad: Any) -> None:
     with pytest.raises(ValueError, match="BLAS threads"):
         ikmp.set_update_threads(bad)
     assert _blas._threads == 1
+
+
+@pytest.mark.usefixtures("two_threads")
+def test_all_or_nothing_releases_with_one_thread(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compressions a transaction held off run, at its release, with the update threads."""
+    from ikmp._inverse import SymmetricInverse
+    from ikmp.kmp import all_or_nothing
+
+    before = blas_threads()
+    model = ikmp.MixtureKMP(
+        reference(), n_models=2, kh=20.0, lambda_mean=1.0, lambda_cov=2.0, max_rank=8
+    )
+    in_compress = record(monkeypatch, SymmetricInverse, "compress")
+
+    def change() -> None:  # enough ranks held off that the release compresses
+        for k in range(12):
+            model.add_via_point(0.04 + 0.08 * k, [0.0, 0.1 * k], 1e-6)
+
+    all_or_nothing([model], change)
+    assert in_compress and all(max(t) == 1 for t in in_compress)
+    assert blas_threads() == before
