@@ -7,6 +7,7 @@ import re
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -675,25 +676,58 @@ def test_a_drag_in_flight_is_not_applied_to_the_next_task(connect: Any) -> None:
     assert app.errors == []
 
 
+def _hold_worker(app: Any) -> tuple[threading.Event, list[str]]:
+    """Keep the tab's worker busy (on a command that waits for the returned event) and record
+    what is posted from then on: picks sent meanwhile all wait in its queue, whatever the
+    timing of the messages."""
+    release, started = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        started.set()
+        release.wait(60)
+
+    app.post("hold", hold)
+    assert started.wait(60), "the worker never took the command"
+    posted: list[str] = []
+    post = app.post
+
+    def recording(what: str, fn: Any) -> None:
+        posted.append(what)
+        post(what, fn)
+
+    app.post = recording
+    return release, posted
+
+
 def test_quick_task_and_letter_picks_end_on_the_last(connect: Any) -> None:
+    """Picks waiting in the queue coalesce: of three quick picks only the last is built."""
     c, app = connect()
     n0 = len(app.session.log)
-    for task in ("obstacle", "transport", "writing"):  # within a few ms
-        c.set_gui("Task", task)
+    release, posted = _hold_worker(app)
+    try:
+        for task in ("obstacle", "transport", "writing"):
+            c.set_gui("Task", task)
+        assert wait_until(lambda: posted.count("task") == 3, 60), posted
+    finally:
+        release.set()
+        del app.post
     assert app.wait_idle(120)
-    time.sleep(0.2)
-    assert app.wait_idle(60)
     picked = [a["task"] for a in app.session.log[n0:] if a["type"] == "task"]
-    assert picked[-1] == "writing" and app.session.task.name == "writing", picked
-    assert "transport" not in picked, picked  # coalesced: replaced while waiting, never built
+    assert picked == ["writing"] and app.session.task.name == "writing", picked
     assert app.g_task.value == "writing"
     letters = [o for o in app.g_letter.options if not o.startswith("LASA") and o != "G"][:3]
     n1 = len(app.session.log)
-    for letter in letters:
-        c.set_gui("Letter", letter)
+    release, posted = _hold_worker(app)
+    try:
+        for letter in letters:
+            c.set_gui("Letter", letter)
+        assert wait_until(lambda: posted.count("letter") == 3, 60), posted
+    finally:
+        release.set()
+        del app.post
     assert wait_until(lambda: app.session.task.label == letters[-1], 60) and app.wait_idle(60)
     built = [a["letter"] for a in app.session.log[n1:] if a["type"] == "task"]
-    assert built[-1] == letters[-1] and letters[1] not in built, built  # the middle: coalesced
+    assert built == [letters[-1]], built
     assert app.g_letter.value == letters[-1] and app.errors == []
 
 
