@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             for r in range(a.repeats):
                 S = (0.5 + r + np.arange(k)) / (a.repeats + k + 1)  # a new place each repeat
                 Y = np.zeros((k, D))
-                for how in ("followed", "afresh"):
+                for how in ("followed", "afresh")[:: 1 if r % 2 == 0 else -1]:  # alternated
                     model.predict(q)  # products kept at q
                     saved = instant.FOLLOWS_PER_RECOMPUTE
                     instant.FOLLOWS_PER_RECOMPUTE = 0 if how == "followed" else 10**9
