@@ -60,7 +60,7 @@ def test_batches_equal_direct_solve(input_dim: int, output_dim: int, products: s
         assert gen.counts.get(kind, 0) >= 3, (kind, gen.counts)
 
 
-def test_mixture_batches_equal_product_of_local_direct_solves() -> None:
+def test_mixture_batches_equal_product_of_local_direct_solves(products: str) -> None:
     n, M = 40, 4
     rng, s, mu, sig, ref = _problem(n, 1, 3, seed=44)
     mix = ikmp.MixtureKMP(ref, n_models=M, **P.kwargs())
