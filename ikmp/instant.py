@@ -330,7 +330,7 @@ TRUNCATION = 1e-13
 #: products instead of following them through each update: following costs O(Q m) an update
 #: (:func:`appended_products`, :func:`deleted_products`, with a large constant), computing them
 #: afresh at the next prediction O(Q m^2) once. ``python scripts/bench_follow.py`` times both
-#: sides of the threshold (at a plot's Q = 100 queries and the benchmark's Q = 5).
+#: sides of the threshold (Q = 5-200 queries).
 FOLLOWS_PER_RECOMPUTE = 200
 
 

@@ -174,8 +174,8 @@ def all_or_nothing(models: Sequence[Any], change: Callable[[], None]) -> None:
     Runs with the update thread count (:func:`ikmp._blas.one_thread`), as the models' own
     operations do: the release compresses or folds what the snapshots held off, small products
     (a compression's ``eigh`` of ``r x r``, ``r`` ~ 100) that two BLAS threads on 2 cores made
-    erratic, up to tens of milliseconds each (``python scripts/bench_basket.py`` times the app's
-    transport baskets, which run in one transaction).
+    erratic (``python scripts/bench_basket.py --compare`` times the app's transport baskets,
+    which run in one transaction, both ways).
     """
     snaps = [m._snapshot() for m in models]
     try:

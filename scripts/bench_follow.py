@@ -23,15 +23,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import ikmp
+from ikmp import instant
+
 #: (n, D, Q): a transport local model with a plot's queries, the writing task, the core
 #: benchmark's local model and iKMP with its 5 queries.
 SIZES = ((30, 6, 100), (200, 2, 200), (250, 3, 5), (250, 3, 100), (1000, 3, 5))
 BATCHES = (2, 3, 6, 12)
 
 
-def reference(n: int, D: int) -> object:
-    import ikmp
-
+def reference(n: int, D: int) -> ikmp.ReferenceTrajectory:
     t = np.linspace(0.0, 1.0, n)
     rng = np.random.default_rng(0)
     mu = np.stack([np.sin(3.0 * (d + 1) * t) for d in range(D)], axis=1)
@@ -44,9 +45,6 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=9)
     a = p.parse_args(argv)
-    import ikmp
-    from ikmp import instant
-
     rule = instant.FOLLOWS_PER_RECOMPUTE
     print(f"FOLLOWS_PER_RECOMPUTE = {rule}; medians of {a.repeats}")
     print("   n  D    Q   m   k   followed     afresh  followed/afresh  rule      refits")

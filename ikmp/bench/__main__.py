@@ -133,7 +133,7 @@ def _run_core(a: argparse.Namespace, progress: bool) -> tuple[dict, str]:
             repeats=a.repeats or 5,
             task_repeats=7,
             progress=progress,
-            # Medians of 5 samples per cell moved by up to one between runs on 2 cores.
+            # More slots than the other tables: these cells are held against a 3x bound.
             mixture_repeats=a.repeats or 15,
         )
     return res, core.markdown(res)
