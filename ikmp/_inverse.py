@@ -238,8 +238,10 @@ class SymmetricInverse:
         C, R = self._Ubuf.shape  # (columns of U, rows of U)
         if rows <= R and cols <= C:
             return
-        # Columns for the rank a fold is due at (at most 256 more) and geometric growth beyond.
-        width = max(cols, 2 * C, min(self.max_rank, 256) + 16)
+        # Columns for the rank a fold is due at (at most 256 more) and geometric growth beyond;
+        # the same columns when only rows are wanted (an append past the inverse's room: the
+        # width doubled on every such growth once, 2^k after k of them).
+        width = C if cols <= C else max(cols, 2 * C, min(self.max_rank, 256) + 16)
         # (not a huge-page buffer: U is read r values a row, and the first update of a new model
         # would pay the fault of a fresh huge page)
         buf = np.empty((width, max(rows, R, self._buf.shape[0])))

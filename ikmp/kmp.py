@@ -13,7 +13,7 @@ import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -32,7 +32,7 @@ from .viapoints import (
     check_ids,
     check_points,
     copy_points,
-    default_zeta,
+    replace_threshold,
 )
 
 log = logging.getLogger("ikmp")
@@ -293,6 +293,21 @@ def _same_queries(qp: QueryProducts, Sq: FloatArray) -> bool:
     return qp.Sq.shape == Sq.shape and bool(np.array_equal(qp.Sq, Sq))
 
 
+ModelT = TypeVar("ModelT", bound="KMPBase")
+
+
+def build_model(
+    cls: type[ModelT], ref: ReferenceTrajectory, params: dict[str, Any], start: ActiveSet | None
+) -> ModelT:
+    """``cls(ref, **params)``, started from a copy of the point set ``start`` (desired points
+    in their slots, what each replaced kept beneath) instead of the bare reference: one refit."""
+    model = cls.__new__(cls)
+    if start is not None:
+        model.__dict__["_start_set"] = start.copy()  # (taken by KMPBase.__init__)
+    model.__init__(ref, **params)  # type: ignore[misc]
+    return model
+
+
 class KMPBase(OnReference):
     """Shared state and prediction of the KMP models.
 
@@ -327,8 +342,11 @@ class KMPBase(OnReference):
         self.kh, self.lambda_mean, self.lambda_cov, self.alpha = kmp_hyperparameters(
             kh, lambda_mean, lambda_cov, alpha
         )
-        self.zeta = default_zeta(ref.s) if zeta is None else positive(zeta, "zeta")
-        self._set = ActiveSet(ref, self.zeta)
+        self._cov_follows_mean = lambda_cov is None  # (get_params: clone(lambda_mean=...))
+        self.zeta = replace_threshold(zeta, ref.s)
+        # (clone's starting set, see build_model: this model's points slot for slot)
+        start: ActiveSet | None = self.__dict__.pop("_start_set", None)
+        self._set = ActiveSet(ref, self.zeta) if start is None else start
         self._next_id = 0
         self.n_refits = 0
         self._K: FloatArray
@@ -362,18 +380,25 @@ class KMPBase(OnReference):
         return ReferenceTrajectory(self._set.s, self._set.mu, self._set.sigma)
 
     def get_params(self) -> dict[str, Any]:
-        """The constructor's keyword arguments."""
+        """The constructor's keyword arguments (``lambda_cov`` None when it was: equal to
+        ``lambda_mean``, also in a clone with another ``lambda_mean``)."""
         return {
             "kh": self.kh,
             "lambda_mean": self.lambda_mean,
-            "lambda_cov": self.lambda_cov,
+            "lambda_cov": None if self._cov_follows_mean else self.lambda_cov,
             "alpha": self.alpha,
             "zeta": self.zeta,
         }
 
     def clone(self, **params: Any) -> KMPBase:
         """A new model of the same class with ``params`` overridden, carrying the same desired
-        points under the same ids (the live refit after a hyperparameter change)."""
+        points under the same ids (the live refit after a hyperparameter change).
+
+        With the same ``zeta`` the new model starts from this one's point set, slot for slot
+        (one refit): eq. (5) depends on the order the points came in (a point may hold an
+        appended slot whose first occupant was removed since), so adding the points again could
+        place them otherwise. A new ``zeta`` applies eq. (5) afresh, the points in id order.
+        """
         unknown = sorted(set(params) - set(self.get_params()))
         if unknown:
             raise ValueError(
@@ -381,9 +406,11 @@ class KMPBase(OnReference):
                 f"{', '.join(self.get_params())}"
             )
         kw = {**self.get_params(), **params}
-        new = type(self)(self.ref, **kw)
-        for vid, v in self._set.via.items():
-            new._add(vid, v.copy())
+        same = replace_threshold(kw["zeta"], self.ref.s) == self.zeta
+        new = build_model(type(self), self.ref, kw, self._set if same else None)
+        if not same:
+            for vid, v in self._set.via.items():
+                new._add(vid, v.copy())
         new._next_id = self._next_id
         return new
 

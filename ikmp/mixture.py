@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import inspect
+import math
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Literal, TypeVar
@@ -10,11 +12,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._blas import one_thread
-from ._validation import FloatArray, as_inputs, positive
+from ._validation import FloatArray, as_finite, as_inputs, as_spd
 from .instant import InstantKMP
-from .kmp import KMP, KMPBase
+from .kmp import KMP, KMPBase, build_model
 from .reference import OnReference, ReferenceTrajectory
-from .viapoints import ViaPoint, check_ids, copy_points, default_zeta
+from .viapoints import ViaPoint, check_ids, copy_points, replace_threshold
 
 T = TypeVar("T")
 
@@ -45,22 +47,36 @@ def fuse_means(A: FloatArray, mean: FloatArray) -> FloatArray:
 
 
 def gaussian_product(
-    mean: FloatArray, cov: FloatArray, floor: float = 0.0
+    mean: ArrayLike, cov: ArrayLike, floor: float = 0.0
 ) -> tuple[FloatArray, FloatArray]:
     """Eq. (17): product of M Gaussians per query.
 
     Parameters
     ----------
-    mean : (M, Q, D) array; cov : (M, Q, D, D) array.
+    mean : (M, Q, D) array; cov : (M, Q, D, D) array of symmetric positive definite matrices.
     floor : float
-        Variance added to every local covariance (see :func:`product_weights`).
+        Variance (>= 0) added to every local covariance (see :func:`product_weights`).
 
     Returns
     -------
     mean : (Q, D), ``Sigma* sum_m Sigma_m^-1 mu_m``; cov : (Q, D, D), ``(sum_m Sigma_m^-1)^-1``.
+
+    Raises ``ValueError`` for shapes that disagree, NaN or inf, covariances that are not
+    symmetric positive definite, or a negative floor.
     """
-    A, cov_star = product_weights(cov, floor)
-    return fuse_means(A, mean), cov_star
+    mu = as_finite(mean, "mean")
+    if mu.ndim != 3:
+        raise ValueError(f"mean must have shape (M, Q, D), got {mu.shape}")
+    M, Q, D = mu.shape
+    C = as_finite(cov, "cov")
+    if C.shape != (M, Q, D, D):
+        raise ValueError(f"cov must have shape (M, Q, D, D) = {(M, Q, D, D)}, got {C.shape}")
+    C = as_spd(C.reshape(M * Q, D, D), "cov", D, stacked=True).reshape(M, Q, D, D)
+    f = float(floor) if np.ndim(floor) == 0 and not isinstance(floor, (bool, str)) else np.nan
+    if not (math.isfinite(f) and f >= 0.0):
+        raise ValueError(f"floor must be a finite number >= 0, got {floor!r}")
+    A, cov_star = product_weights(C, f)
+    return fuse_means(A, mu), cov_star
 
 
 #: Variance floor of eq. (17) in units of ``alpha`` (the prior variance): far below any
@@ -133,7 +149,7 @@ class MixtureKMP(OnReference):
         self.parallel = bool(parallel)
         self.local = local
         self.random_state = random_state
-        zeta_ = default_zeta(ref.s) if zeta is None else positive(zeta, "zeta")
+        zeta_ = replace_threshold(zeta, ref.s)
         self._params = dict(
             kh=kh,
             lambda_mean=lambda_mean,
@@ -148,9 +164,19 @@ class MixtureKMP(OnReference):
             order = np.random.default_rng(random_state).permutation(ref.n_points)
         self.segments = [np.sort(p) for p in np.array_split(order, self.n_models)]
         cls: type[KMPBase] = InstantKMP if local == "instant" else KMP
+        own = [p for p in inspect.signature(cls.__init__).parameters if p not in ("self", "ref")]
+        unknown = sorted(set(local_kw) - set(own))
+        if unknown:
+            raise ValueError(
+                f"unknown parameter(s) {', '.join(unknown)} for local={local!r} models; "
+                f"expected some of {', '.join(own)}"
+            )
         self._pool = ThreadPoolExecutor(self.n_models) if self.parallel else None
+        # (clone's starting sets, one per local model: see clone)
+        starts = self.__dict__.pop("_start_sets", None) or [None] * self.n_models
         self.models: list[KMPBase] = self._map(
-            lambda seg: cls(ref.subset(seg), **self._params), self.segments
+            lambda part: build_model(cls, ref.subset(part[0]), self._params, part[1]),
+            list(zip(self.segments, starts, strict=True)),
         )
         self._via: dict[int, ViaPoint] = {}
         self._next_id = 0
@@ -197,10 +223,25 @@ class MixtureKMP(OnReference):
         }
 
     def clone(self, **params: Any) -> MixtureKMP:
-        """A new mixture with ``params`` overridden, carrying the same desired points and ids."""
-        new = MixtureKMP(self.ref, **{**self.get_params(), **params})
-        for vid, v in self._via.items():
-            new._add(vid, v)
+        """A new mixture with ``params`` overridden, carrying the same desired points and ids.
+
+        With the same division of the reference (``n_models``, ``division``, ``random_state``)
+        and ``zeta``, each local model starts from this one's point set, slot for slot (see
+        :meth:`ikmp.KMP.clone`); otherwise eq. (5) is applied afresh, the points in id order.
+        """
+        kw = {**self.get_params(), **params}
+        new = MixtureKMP.__new__(MixtureKMP)
+        same = kw["n_models"] == self.n_models and kw["division"] == self.division
+        if self.division == "random":
+            same = same and kw["random_state"] == self.random_state
+        if same and replace_threshold(kw["zeta"], self.ref.s) == self._params["zeta"]:
+            new.__dict__["_start_sets"] = [m._set for m in self.models]  # (copied by build_model)
+            new.__init__(self.ref, **kw)  # type: ignore[misc]
+            new._via = dict(self._via)  # (points are not mutated: see _snapshot)
+        else:
+            new.__init__(self.ref, **kw)  # type: ignore[misc]
+            for vid, v in self._via.items():
+                new._add(vid, v)
         new._next_id = self._next_id
         return new
 

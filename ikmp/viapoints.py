@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._inverse import NotPositiveDefinite, chol_inv
-from ._validation import FloatArray, as_finite, as_inputs
+from ._validation import FloatArray, as_finite, as_inputs, positive
 from .reference import ReferenceTrajectory
 
 
@@ -93,7 +93,11 @@ def check_points(
 
 def check_ids(vids: Any, check_id: Callable[[Any], object]) -> list[int]:
     """Distinct known desired-point ids, in order, each checked by a model's ``check_id``."""
-    if isinstance(vids, (str, bytes, dict)) or not hasattr(vids, "__iter__"):
+    if (
+        isinstance(vids, (str, bytes, dict))
+        or not hasattr(vids, "__iter__")
+        or (isinstance(vids, np.ndarray) and vids.ndim == 0)  # (has __iter__, cannot iterate)
+    ):
         raise ValueError(f"vids must be a sequence of via-point ids, got {vids!r}")
     out = list(vids)
     for vid in out:
@@ -131,21 +135,43 @@ class Plan:
     precision: FloatArray | None = None
 
 
+#: The default ``zeta`` is half the smallest spacing less this fraction of it, so that a point
+#: halfway between the two closest inputs is appended (eq. 5 replaces only when strictly closer)
+#: whatever the rounding of its input: on an evenly spaced grid every midpoint is such a tie,
+#: and rounding replaced about one in eight (``linspace`` grids) before the margin.
+ZETA_MARGIN = 1e-9
+
+
 def default_zeta(s: FloatArray) -> float:
-    """Half the smallest distance between two reference inputs (the default threshold)."""
+    """Half the smallest distance between two reference inputs, less :data:`ZETA_MARGIN` of it
+    (the default threshold of eq. 5); ``inf`` when no two inputs differ (each desired point
+    then replaces the nearest point)."""
     if s.shape[0] < 2:
         return np.inf
     if s.shape[1] == 1:
         with np.errstate(over="ignore"):  # inputs spanning more than the float range
             d = np.diff(np.sort(s[:, 0]))
         d = d[d > 0]
-        return 0.5 * float(d.min()) if d.size else np.inf
-    from scipy.spatial import cKDTree
+    else:
+        from scipy.spatial import cKDTree
 
-    dist, _ = cKDTree(s).query(s, k=2)
-    d = dist[:, 1]
-    d = d[d > 0]
-    return 0.5 * float(d.min()) if d.size else np.inf
+        dist, _ = cKDTree(s).query(s, k=2)
+        d = dist[:, 1]
+        d = d[d > 0]
+    return 0.5 * (1.0 - ZETA_MARGIN) * float(d.min()) if d.size else np.inf
+
+
+def replace_threshold(zeta: Any, s: FloatArray) -> float:
+    """``zeta`` of eq. (5) for reference inputs ``s``: :func:`default_zeta` when None, else a
+    number > 0 (``inf``: every desired point replaces the nearest point)."""
+    if zeta is None:
+        return default_zeta(s)
+    if isinstance(zeta, (int, float, np.integer, np.floating)) and not isinstance(
+        zeta, (bool, np.bool_)
+    ):
+        if float(zeta) == np.inf:
+            return np.inf
+    return positive(zeta, "zeta")
 
 
 def precisions(sigma: FloatArray) -> FloatArray:

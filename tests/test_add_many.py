@@ -263,6 +263,7 @@ def test_remove_via_points_bad_ids_change_nothing() -> None:
             ([True], "unknown via-point id True"),
             (ids[0], "vids must be a sequence"),
             ("01", "vids must be a sequence"),
+            (np.array(ids[0]), "vids must be a sequence"),  # (0-d: once a TypeError)
         ]:
             with pytest.raises(ValueError, match=re.escape(msg)):
                 m.remove_via_points(bad)

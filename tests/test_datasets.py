@@ -547,6 +547,10 @@ BAD_FILES = [
     (b"demo,t,x\n0,0,1\n0,1,2\n", "a.npy", {}, "is not an NPY file: its content looks like plain"),
     # NPZ
     (_npz(demo_0=_GOOD, demo_2=_GOOD), "a.npz", {}, "missing demo_1"),
+    # (a number the file chooses sizes nothing: the loader once built the set of indices up to it)
+    (_npz(demo_0=_GOOD, demo_1000000000000=_GOOD), "a.npz", {}, "missing demo_1$"),
+    (_npz(demo_0=_GOOD, demo_99999999999999999999=_GOOD), "a.npz", {}, "'demo_9999"),
+    (_npz(demo_0=_GOOD, **{"demo_\u00b2": _GOOD}), "a.npz", {}, "unexpected array 'demo_\u00b2'"),
     (_npz(demo_0=_GOOD, extra=_GOOD), "a.npz", {}, "unexpected array 'extra'"),
     (_npz(demo_0=_GOOD, demo_1=_GOOD[:, :2]), "a.npz", {}, "demo 1 has 2 columns but demo 0 has 3"),
     (_npz(demo_0=np.where(_GOOD > 3, np.inf, _GOOD)), "a.npz", {}, "NaN or inf"),

@@ -67,6 +67,27 @@ def test_deferred_factor_written_in_place_and_sized_by_its_rank() -> None:
     assert W._Ubuf.shape[0] <= 512
 
 
+def test_appends_past_the_room_keep_the_width_of_U() -> None:
+    """Hundreds of appends, the inverse's buffer regrown every few: U's buffer gains rows with
+    it but keeps its columns (they doubled on every regrowth once: 3-32 GiB asked for after a
+    session file's 130-200 points)."""
+    import ikmp
+
+    n = 20
+    s = np.linspace(0.0, 1.0, n)
+    ref = ikmp.ReferenceTrajectory(s, np.sin(s)[:, None], np.full((n, 1, 1), 1e-2))
+    m = ikmp.InstantKMP(ref, kh=5.0)
+    growths = 0
+    for k in range(300):
+        cap = m._Wm._buf.shape[0]
+        m.add_via_point(1.0 + 0.06 * (k + 1), [0.1], 1e-2)  # appended (beyond the reference)
+        growths += m._Wm._buf.shape[0] > cap
+    assert m.n_points == n + 300 and growths >= 10
+    for W in (m._Wm, m._Wc):
+        assert W._Ubuf.shape[0] <= 2 * (m.max_rank + 16), W._Ubuf.shape
+        assert W._Ubuf.shape[1] == W._buf.shape[0]
+
+
 def _dense_append(dense: np.ndarray, u: np.ndarray, G: np.ndarray) -> np.ndarray:
     uG = u @ G
     return np.block([[dense + uG @ u.T, -uG], [-uG.T, G]])

@@ -241,8 +241,15 @@ def test_bad_input_seven_dimensional_inputs(name: str) -> None:
 
 
 @pytest.mark.parametrize("name", [*SINGLE, "MixtureKMP"])
-@pytest.mark.parametrize("key", ["kh", "lambda_mean", "lambda_cov", "alpha", "zeta"])
-@pytest.mark.parametrize("value", [0.0, -1.0, np.nan, np.inf, "x"])
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        (key, value)
+        for key in ("kh", "lambda_mean", "lambda_cov", "alpha", "zeta")
+        for value in (0.0, -1.0, np.nan, np.inf, -np.inf, "x")
+        if (key, value) != ("zeta", np.inf)  # (zeta = inf: always replace the nearest point)
+    ],
+)
 def test_bad_hyperparameters(name: str, key: str, value: Any) -> None:
     _, _, _, _, ref = _ref(12, 1, 2)
     kw = {**P.kwargs(), key: value}

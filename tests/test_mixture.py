@@ -234,6 +234,20 @@ def test_bad_division_or_local(key: str, value: str) -> None:
         ikmp.MixtureKMP(ref, n_models=2, kh=1.0, **{key: value})  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize(
+    ("local", "kw"), [("instant", {"foo": 1}), ("batch", {"max_rank": 4}), ("batch", {"x": 1})]
+)
+def test_unknown_local_parameters(local: str, kw: dict[str, int]) -> None:
+    """Keywords the local models do not take: a ValueError naming them (not a TypeError)."""
+    _, _, _, _, ref = _problem(20, 1, 2, seed=28)
+    key = next(iter(kw))
+    with pytest.raises(ValueError, match=f"unknown parameter\\(s\\) {key} for local='{local}'"):
+        ikmp.MixtureKMP(ref, n_models=2, kh=1.0, local=local, **kw)  # type: ignore[arg-type]
+    mix = ikmp.MixtureKMP(ref, n_models=2, kh=1.0, local=local)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=f"unknown parameter\\(s\\) {key}"):
+        mix.clone(**kw)
+
+
 def test_mixture_narrow_kernel_equals_product_of_local_direct_solves(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -354,3 +368,39 @@ def test_queries_that_change_every_time_are_not_kept_beside() -> None:
         model.predict(grid)
         model.predict(rng.uniform(0.0, 1.0, (5, 1)))
     assert len(model._valid_products()) == 2
+
+
+def test_public_gaussian_product_equals_the_solves() -> None:
+    """``ikmp.gaussian_product`` (eq. 17) against the product by solves, M = 3, Q = 5, D = 3."""
+    rng = np.random.default_rng(71)
+    M, Q, D = 3, 5, 3
+    A = rng.standard_normal((M, Q, D, D))
+    cov = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(D)
+    mean = rng.standard_normal((M, Q, D))
+    got_mean, got_cov = ikmp.gaussian_product(mean, cov)
+    want_mean, want_cov = gaussian_product(list(mean), list(cov))
+    assert_allclose(got_mean, want_mean, rtol=1e-10, atol=1e-12)
+    assert_allclose(got_cov, want_cov, rtol=1e-10, atol=1e-12)
+    floored = ikmp.gaussian_product(mean, cov, floor=0.5)
+    want = gaussian_product(list(mean), list(cov + 0.5 * np.eye(D)))
+    assert_allclose(floored[0], want[0], rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda m, c, f: (m[..., :2], c, f), "cov must have shape"),
+        (lambda m, c, f: (m[0], c, f), "mean must have shape \\(M, Q, D\\)"),
+        (lambda m, c, f: (m, np.where(c > 0, np.nan, c), f), "cov contains NaN"),
+        (lambda m, c, f: (m + np.inf, c, f), "mean contains NaN or inf"),
+        (lambda m, c, f: (m, -c, f), "cov is not positive definite"),
+        (lambda m, c, f: (m, c + np.triu(np.ones(3), 1), f), "cov is not symmetric"),
+        (lambda m, c, f: (m, c, -1.0), "floor must be a finite number >= 0"),
+        (lambda m, c, f: (m, c, np.nan), "floor must be"),
+    ],
+)
+def test_public_gaussian_product_rejects_bad_input(change: object, match: str) -> None:
+    mean = np.zeros((2, 4, 3))
+    cov = np.tile(np.eye(3), (2, 4, 1, 1))
+    with pytest.raises(ValueError, match=match):
+        ikmp.gaussian_product(*change(mean, cov, 0.0))  # type: ignore[operator]

@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from kmp_reference import (
     Eq5Model,
+    Params,
+    direct_predict,
     half_min_spacing,
     one_blas_thread,
     sorted_rows,
@@ -125,19 +127,36 @@ def test_default_zeta_is_half_the_smallest_spacing() -> None:
     rng = np.random.default_rng(3)
     t = np.sort(rng.uniform(0, 5, 25))
     ref = ikmp.ReferenceTrajectory(t, np.sin(t)[:, None], np.full((25, 1, 1), 1e-3))
-    assert ikmp.KMP(ref, kh=1.0).zeta == pytest.approx(half_min_spacing(t), rel=1e-12)
+    # less a margin of 1e-9 of it (ZETA_MARGIN: midpoints append whatever the rounding)
+    zeta = ikmp.KMP(ref, kh=1.0).zeta
+    assert zeta == pytest.approx(half_min_spacing(t), rel=2e-9) and zeta < half_min_spacing(t)
     s7, mu7, sig7 = synthetic_reference(30, 7, 2, rng)
     ref7 = ikmp.ReferenceTrajectory(s7, mu7, sig7)
-    assert ikmp.InstantKMP(ref7, kh=1.0).zeta == pytest.approx(half_min_spacing(s7), rel=1e-12)
+    assert ikmp.InstantKMP(ref7, kh=1.0).zeta == pytest.approx(half_min_spacing(s7), rel=2e-9)
     assert ikmp.KMP(ref, kh=1.0, zeta=0.3).zeta == 0.3
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_midpoints_of_an_even_grid_are_appended(name: str) -> None:
+    """On an evenly spaced grid every midpoint is at distance zeta (half the spacing) from two
+    inputs, up to rounding: each must be appended (rounding replaced about one in eight)."""
+    for n, t1 in ((7, 1.0), (21, 1.0), (50, 10.0), (200, 2.0)):
+        s = np.linspace(0.0, t1, n)
+        ref = ikmp.ReferenceTrajectory(s, np.zeros((n, 1)), np.full((n, 1, 1), 0.01))
+        m = _model(name, ref, kh=20.0 / t1**2)
+        mids = 0.5 * (s[:-1] + s[1:])
+        for i in range(0, n - 1, max(1, (n - 1) // 12)):
+            vid = m.add_via_point(mids[i], [1.0], 1e-6)
+            assert _points(m) == (n + 4 if name == "MixtureKMP" else n + 1), (n, i)
+            m.remove_via_point(vid)
 
 
 @pytest.mark.parametrize("name", ["KMP", "InstantKMP"])
 def test_replace_only_when_strictly_closer_than_zeta(name: str) -> None:
-    t = np.arange(10.0)  # zeta = 0.5, exactly representable distances
+    t = np.arange(10.0)  # zeta = 0.5 (given): exactly representable distances
     mu = np.stack([np.sin(t), np.cos(t)], axis=1)
     ref = ikmp.ReferenceTrajectory(t, mu, np.tile(1e-3 * np.eye(2), (10, 1, 1)))
-    m = _model(name, ref, kh=0.5)
+    m = _model(name, ref, kh=0.5, zeta=0.5)
     assert m.zeta == 0.5
     m.add_via_point(3.5, [1.0, 1.0])  # distance == zeta: appended
     assert m.n_points == 11
@@ -202,6 +221,124 @@ def test_mixture_applies_eq5_within_each_local_model() -> None:
         assert sum(owner) == 1
         for local, own, g in zip(mix.models, owner, mix.segments, strict=True):
             assert local.n_points == len(g) + (0 if own else 1)
+
+
+def _points(m: Any) -> int:
+    """Points of a model's updated reference (a mixture's, summed over its local models)."""
+    return sum(x.n_points for x in m.models) if hasattr(m, "models") else int(m.n_points)
+
+
+def _history(m: Any, s: np.ndarray, h: float) -> tuple[int, int]:
+    """A history eq. (5) cannot replay: ``a`` is appended halfway between two inputs, ``b``
+    (nearest to ``a``) replaces it, ``a`` goes: ``b`` holds an appended slot, though alone it
+    would replace the reference input ``s[7]`` (0.45 h away, closer than zeta)."""
+    a = m.add_via_point(s[7] + 0.5 * h, [1.0], 1e-3)
+    b = m.add_via_point(s[7] + 0.45 * h, [-1.0], 1e-3)
+    c = m.add_via_point(s[15], [0.5], 1e-3)  # replaces a reference point
+    m.move_via_point(c, [0.7])
+    m.remove_via_point(a)
+    return b, c
+
+
+CLONED = [*MODELS, "random mixture"]
+
+
+def _cloned_model(name: str, ref: ikmp.ReferenceTrajectory, **kw: Any) -> Any:
+    if name == "random mixture":
+        return ikmp.MixtureKMP(ref, 3, "random", random_state=2, **kw)
+    return _model(name, ref, **kw)
+
+
+@pytest.mark.parametrize("name", CLONED)
+def test_clone_carries_the_point_set_slot_for_slot(name: str) -> None:
+    """``clone`` predicts as the model it copies (the same set, not the points added again in
+    id order), with new hyperparameters as a model built with them that saw the same history,
+    and a removal afterwards restores the same reference point in both."""
+    n = 24
+    s = np.linspace(0.0, 1.0, n)
+    h = s[1] - s[0]
+    ref = ikmp.ReferenceTrajectory(s, np.sin(3 * s)[:, None], np.full((n, 1, 1), 1e-2))
+    q = np.linspace(-0.1, 1.1, 57)
+    m = _cloned_model(name, ref, kh=50.0)
+    b, c = _history(m, s, h)
+    twin, smooth = m.clone(), m.clone(kh=20.0, lambda_mean=2.0)
+    other = _cloned_model(name, ref, kh=20.0, lambda_mean=2.0)
+    assert _history(other, s, h) == (b, c)
+    assert _points(twin) == _points(m) == _points(other)
+    assert twin.via_points.keys() == m.via_points.keys() == {b, c}
+    for x, y in ((twin, m), (smooth, other)):
+        mx, cx = x.predict(q)
+        my, cy = y.predict(q)
+        assert_allclose(mx, my, rtol=1e-9, atol=1e-12)
+        assert_allclose(cx, cy, rtol=1e-9, atol=1e-12)
+    truth = direct_predict(
+        np.append(s, s[7] + 0.45 * h),
+        np.append(np.where(s == s[15], 0.7, np.sin(3 * s)), -1.0)[:, None],
+        np.append(np.where(s == s[15], 1e-3, 1e-2), 1e-3)[:, None, None],
+        q,
+        Params(kh=50.0),
+    )
+    if name in ("KMP", "InstantKMP"):  # (a mixture's own against its local solves elsewhere)
+        assert_allclose(twin.predict(q)[0], truth[0], rtol=1e-8, atol=1e-10)
+    for x in (twin, m):
+        x.remove_via_point(b)  # its appended slot goes
+        x.add_via_point(s[3], [0.2], 1e-3)  # the next id, in both
+    assert twin.via_points.keys() == m.via_points.keys()
+    assert_allclose(twin.predict_mean(q), m.predict_mean(q), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", CLONED)
+def test_clone_with_a_new_zeta_applies_eq5_afresh(name: str) -> None:
+    """A new ``zeta`` (or a new division of a mixture) adds the points again in id order under
+    eq. (5): ``b`` alone then replaces ``s[7]``."""
+    n = 24
+    s = np.linspace(0.0, 1.0, n)
+    h = s[1] - s[0]
+    ref = ikmp.ReferenceTrajectory(s, np.sin(3 * s)[:, None], np.full((n, 1, 1), 1e-2))
+    q = np.linspace(0.0, 1.0, 31)
+    m = _cloned_model(name, ref, kh=50.0)
+    b, c = _history(m, s, h)
+    new = m.clone(zeta=0.49 * h)
+    fresh = _cloned_model(name, ref, kh=50.0, zeta=0.49 * h)
+    fresh.add_via_point(s[7] + 0.45 * h, [-1.0], 1e-3)
+    fresh.add_via_point(s[15], [0.7], 1e-3)
+    assert new.via_points.keys() == {b, c}
+    assert_allclose(new.predict_mean(q), fresh.predict_mean(q), rtol=1e-9, atol=1e-12)
+    assert _points(new) == _points(fresh)
+    if name == "random mixture":
+        other = m.clone(random_state=5)  # another partition
+        assert [len(g) for g in other.segments] == [8, 8, 8]
+        part = ikmp.MixtureKMP(ref, 3, "random", random_state=5, kh=50.0)
+        part.add_via_point(s[7] + 0.45 * h, [-1.0], 1e-3)
+        part.add_via_point(s[15], [0.7], 1e-3)
+        assert_allclose(other.predict_mean(q), part.predict_mean(q), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", CLONED)
+def test_a_reference_without_two_distinct_inputs(name: str) -> None:
+    """One reference point, or all inputs equal: the default zeta is inf (each desired point
+    replaces the nearest); the model, a mixture of such parts and their clones are built."""
+    one = ikmp.ReferenceTrajectory([0.5], [[1.0, 2.0]], [0.1 * np.eye(2)])
+    same = ikmp.ReferenceTrajectory(
+        np.zeros(6), np.arange(12.0).reshape(6, 2), [0.1 * np.eye(2)] * 6
+    )
+    for ref in (one, same):
+        if name in ("KMP", "InstantKMP") or ref is same:
+            m = _cloned_model(name, ref, kh=1.0)
+        else:
+            m = ikmp.MixtureKMP(ref, 1, kh=1.0)
+        assert m.get_params()["zeta"] == np.inf
+        vid = m.add_via_point(0.25, [0.0, 0.0], 1e-6)
+        assert_allclose(m.predict_mean([0.25]), [[0.0, 0.0]], atol=1e-4)
+        twin = m.clone()
+        assert_allclose(twin.predict_mean([0.25]), m.predict_mean([0.25]), atol=1e-12)
+        before = m.predict_mean([0.0])
+        twin.remove_via_point(vid)
+        m.remove_via_point(vid)
+        assert_allclose(twin.predict_mean([0.0]), m.predict_mean([0.0]), atol=1e-12)
+        assert not np.allclose(before, m.predict_mean([0.0]))
+    with pytest.raises(ValueError, match="zeta must be"):
+        ikmp.KMP(one, kh=1.0, zeta=-np.inf)
 
 
 @pytest.mark.parametrize("name", MODELS)

@@ -87,6 +87,7 @@ class NullSpaceKMP(OnReference):
         self.kh, self.lambda_mean, self.lambda_cov, self.alpha = kmp_hyperparameters(
             kh, lambda_mean, lambda_cov, alpha
         )
+        self._cov_follows_mean = lambda_cov is None  # (as in KMP.get_params)
         self.search_range = positive(search_range, "search_range")
         self.maxiter = int(maxiter)
         self.tol = positive(tol, "tol")
@@ -121,7 +122,7 @@ class NullSpaceKMP(OnReference):
         return {
             "kh": self.kh,
             "lambda_mean": self.lambda_mean,
-            "lambda_cov": self.lambda_cov,
+            "lambda_cov": None if self._cov_follows_mean else self.lambda_cov,
             "alpha": self.alpha,
             "search_range": self.search_range,
             "maxiter": self.maxiter,

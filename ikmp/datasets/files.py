@@ -472,8 +472,17 @@ def _parse_npz(
                 raw = fh.read(max_bytes + 1)
         except Exception as exc:  # BadZipFile (bad CRC), zlib.error, LZMAError, OSError (bz2)...
             raise ValueError(f"{label}: cannot read {info.filename!r} ({_brief(exc)})") from None
-        if key.startswith("demo_") and key[5:].isdigit() and str(int(key[5:])) == key[5:]:
-            demos[int(key[5:])] = _numeric(_npy_array(raw, label, key), key, label)
+        digits = key[5:]
+        # ASCII digits only (str.isdigit accepts superscripts, which int() refuses) and a
+        # length int() takes; no leading zeros (demo_01 is not demo_1).
+        if (
+            key.startswith("demo_")
+            and 0 < len(digits) <= 18
+            and digits.isascii()
+            and digits.isdigit()
+            and str(int(digits)) == digits
+        ):
+            demos[int(digits)] = _numeric(_npy_array(raw, label, key), key, label)
         elif key == "input_dim":
             value = _npy_array(raw, label, key)
             if value.shape != () or value.dtype.kind not in "iu":
@@ -498,10 +507,11 @@ def _parse_npz(
     if not demos:
         raise ValueError(f"{label}: the NPZ archive has no demo_0, demo_1, ... arrays")
     if sorted(demos) != list(range(len(demos))):
-        missing = sorted(set(range(max(demos) + 1)) - set(demos))
+        # The first index not present: at most len(demos) (not a range the file's numbers size).
+        missing = next(h for h in range(len(demos) + 1) if h not in demos)
         raise ValueError(
             f"{label}: demonstrations must be numbered demo_0 ... demo_{len(demos) - 1} without "
-            f"gaps; missing demo_{missing[0]}"
+            f"gaps; missing demo_{missing}"
         )
     joints = [demos[h] for h in range(len(demos))]
     for h, j in enumerate(joints):
