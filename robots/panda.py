@@ -103,10 +103,43 @@ def _err(M: pin.SE3, Mdes: pin.SE3) -> float:
     return float(np.linalg.norm(pin.log6(M.actInv(Mdes)).vector))
 
 
+def _real(x: ArrayLike, name: str) -> NDArray[np.float64]:
+    """``x`` as a float array: real numbers only (no booleans, complex numbers, strings or
+    mappings), so a wrong type is a ValueError naming ``name`` (not a TypeError or a silent
+    cast)."""
+    if isinstance(x, (dict, str, bytes)):
+        raise ValueError(f"{name} must be an array of real numbers, got {type(x).__name__}")
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError):  # ragged nesting
+        raise ValueError(f"{name} must be a rectangular array of real numbers") from None
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must hold real numbers, got dtype {a.dtype}")
+    return np.array(a, dtype=float)
+
+
+def _positive(x: object, name: str) -> float:
+    """A finite real number > 0."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {x!r}")
+    if not (math.isfinite(float(x)) and float(x) > 0.0):
+        raise ValueError(f"{name} must be a finite number > 0, got {x!r}")
+    return float(x)
+
+
+def _count(x: object, name: str, low: int) -> int:
+    """An integer >= ``low`` (no booleans or floats)."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer, got {x!r}")
+    if x < low:
+        raise ValueError(f"{name} must be >= {low}, got {x}")
+    return int(x)
+
+
 def _as_transform(base: ArrayLike | None, name: str = "base") -> NDArray[np.float64]:
     if base is None:
         return np.eye(4)
-    T = np.array(base, dtype=float)
+    T = _real(base, name)
     if T.shape != (4, 4):
         raise ValueError(f"{name} must be a 4x4 homogeneous transform, got shape {T.shape}")
     if not np.all(np.isfinite(T)):
@@ -120,12 +153,15 @@ def _as_transform(base: ArrayLike | None, name: str = "base") -> NDArray[np.floa
 
 
 def _unit_quat(quat: ArrayLike, name: str) -> NDArray[np.float64]:
-    qa = np.array(quat, dtype=float)
+    qa = _real(quat, name)
     if qa.shape[-1:] != (4,):
         raise ValueError(f"{name} must have 4 components (w, x, y, z), got shape {qa.shape}")
     if not np.all(np.isfinite(qa)):
         raise ValueError(f"{name} contains NaN or inf")
-    n = np.linalg.norm(qa, axis=-1, keepdims=True)
+    # The norm of the rescaled quaternion (components past 1e154 would overflow its square).
+    scale = np.max(np.abs(qa), axis=-1, keepdims=True)
+    safe = np.where(scale > 0.0, scale, 1.0)
+    n = scale * np.linalg.norm(qa / safe, axis=-1, keepdims=True)
     if np.any(n < MIN_QUAT_NORM):
         raise ValueError(
             f"{name} has a quaternion of norm < {MIN_QUAT_NORM} (orientation undefined)"
@@ -144,10 +180,10 @@ class Panda:
     tol_position : convergence tolerance (and ``ok`` threshold) on the position error, metres.
     tol_rotation : convergence tolerance (and ``ok`` threshold) on the rotation error, radians.
     max_iter : solver iterations allowed per pose.
-    restarts : when the first pose of a path solved from scratch is not reached from the start
-        configuration, it is retried from this many fixed random configurations (the first one
-        reached wins). Later poses are only ever started from their neighbours (or the cache),
-        so that joint paths stay continuous.
+    restarts : when the first pose of a path is not reached from its start (nor, warm-started,
+        from the start configuration), it is retried from this many fixed random configurations
+        (the first one reached wins). Later poses are only ever started from their neighbours
+        (or the cache), so that joint paths stay continuous.
 
     Notes
     -----
@@ -185,13 +221,10 @@ class Panda:
         self.orientation = _unit_quat(down, "orientation")
         if self.orientation.shape != (4,):
             raise ValueError(f"orientation must have shape (4,), got {self.orientation.shape}")
-        if not (tol_position > 0.0 and tol_rotation > 0.0 and max_iter >= 1):
-            raise ValueError("tol_position, tol_rotation must be > 0 and max_iter >= 1")
-        self.tol_position = float(tol_position)
-        self.tol_rotation = float(tol_rotation)
-        self.max_iter = int(max_iter)
-        if restarts < 0:
-            raise ValueError(f"restarts must be >= 0, got {restarts}")
+        self.tol_position = _positive(tol_position, "tol_position")
+        self.tol_rotation = _positive(tol_rotation, "tol_rotation")
+        self.max_iter = _count(max_iter, "max_iter", 1)
+        restarts = _count(restarts, "restarts", 0)
         # Fixed seeds, so that results do not depend on the call history.
         rng = np.random.default_rng(0)
         self._restart_seeds = rng.uniform(self.lower + 0.2, self.upper - 0.2, (int(restarts), 7))
@@ -211,7 +244,7 @@ class Panda:
         -------
         (7,) or (T, 7) position (m) + unit quaternion w x y z.
         """
-        qa = np.array(q, dtype=float)
+        qa = _real(q, "q")
         if qa.ndim not in (1, 2) or qa.shape[-1] != 7:
             raise ValueError(f"q must have shape (7,) or (T, 7), got {qa.shape}")
         if not np.all(np.isfinite(qa)):
@@ -251,18 +284,21 @@ class Panda:
         -------
         (8,) or (T, 8): the 7 arm joints, then ``panda_finger_joint1``.
         """
-        qa = np.asarray(q, dtype=float)
+        qa = _real(q, "q")
         if qa.shape[-1:] != (7,) or qa.ndim > 2:
             raise ValueError(f"q must have shape (7,) or (T, 7), got {qa.shape}")
-        if not 0.0 <= finger <= 0.04:
-            raise ValueError(f"finger opening must be in [0, 0.04] m, got {finger}")
-        return np.concatenate([qa, np.full((*qa.shape[:-1], 1), finger)], axis=-1)
+        if not np.all(np.isfinite(qa)):
+            raise ValueError("q contains NaN or inf")
+        f = _real(finger, "finger")
+        if f.shape != () or not 0.0 <= float(f) <= 0.04:
+            raise ValueError(f"finger opening must be a number in [0, 0.04] m, got {finger!r}")
+        return np.concatenate([qa, np.full((*qa.shape[:-1], 1), float(f))], axis=-1)
 
     def check_q(self, q: ArrayLike | None, name: str = "q") -> NDArray[np.float64] | None:
         """Validated (7,) copy of q within the joint limits (None passes through)."""
         if q is None:
             return None
-        qa = np.array(q, dtype=float)
+        qa = _real(q, name)
         if qa.shape != (7,):
             raise ValueError(f"{name} must have shape (7,), got {qa.shape}")
         if not np.all(np.isfinite(qa)):
@@ -277,7 +313,7 @@ class Panda:
         self, poses: ArrayLike, position_only: bool = False, orientation: ArrayLike | None = None
     ) -> NDArray[np.float64]:
         """Validated world targets (T, 7), quaternions normalised; see ``ik_path``."""
-        P = np.array(poses, dtype=float)
+        P = _real(poses, "poses")
         if P.ndim != 2 or P.shape[1] not in (3, 7) or len(P) == 0:
             raise ValueError(f"poses must have shape (T, 7) or (T, 3) with T >= 1, got {P.shape}")
         if not np.all(np.isfinite(P)):
@@ -386,7 +422,14 @@ class Panda:
             else:
                 seed = cq[i]  # the neighbour kept its solution (or i == 0)
             q, bMf, n = self._solve(seed, bMdes)
-            if i == 0 and cq is None and not self._reached(bMf, bMdes):
+            if i == 0 and cq is not None and not self._reached(bMf, bMdes):
+                # The previous solution did not lead there: also as from scratch (the result
+                # for a reachable first pose does not depend on the previous call).
+                q1, M1, n1 = self._solve(q_start, bMdes)
+                n += n1
+                if _err(M1, bMdes) < _err(bMf, bMdes):
+                    q, bMf = q1, M1
+            if i == 0 and not self._reached(bMf, bMdes):
                 q, bMf, n = self._restart(q, bMf, n, bMdes)
             if cq is not None and i > 0 and abs(q - Q[i - 1]).max() > FLIP_GUARD:
                 # Guard against a configuration flip: also try from the new neighbour.

@@ -415,6 +415,12 @@ def _with(idx: tuple, value: float) -> np.ndarray:
         ({"poses": GOOD[:, :3], "orientation": [0, 0, 0, 0]}, "orientation has a quaternion"),
         ({"poses": GOOD[:, :3], "orientation": [1, 0, 0]}, "orientation must have 4"),
         ({"poses": GOOD, "orientation": DOWN_WXYZ}, "only used with position_only"),
+        ({"poses": {}}, "poses must be an array of real numbers, got dict"),
+        ({"poses": GOOD + 0j}, "poses must hold real numbers, got dtype complex"),
+        ({"poses": GOOD > 0}, "poses must hold real numbers, got dtype bool"),
+        ({"poses": [[0.5, 0, 0.4, "a", 1, 0, 0]]}, "poses must hold real numbers"),
+        ({"poses": [[0.5, 0, 0.4], [0.5, 0]]}, "poses must be a rectangular array"),
+        ({"poses": GOOD, "q0": "abc"}, "q0 must be an array of real numbers"),
     ],
 )
 def test_ik_bad_input(kwargs, match):
@@ -431,9 +437,15 @@ def test_ik_bad_input(kwargs, match):
         ({"base": np.diag([1.0, 1.0, -1.0, 1.0])}, "not a rotation"),
         ({"base": 2 * np.eye(4)}, "not a rotation"),
         ({"orientation": [0.0, 0.0, 0.0, 0.0]}, "orientation has a quaternion"),
-        ({"tol_position": 0.0}, "must be > 0"),
+        ({"tol_position": 0.0}, "tol_position must be a finite number > 0"),
         ({"max_iter": 0}, "max_iter"),
         ({"restarts": -1}, "restarts"),
+        ({"tol_position": "a"}, "tol_position must be a number"),
+        ({"tol_rotation": np.nan}, "tol_rotation must be a finite number > 0"),
+        ({"max_iter": "5"}, "max_iter must be an integer"),
+        ({"restarts": None}, "restarts must be an integer"),
+        ({"restarts": 1.5}, "restarts must be an integer"),
+        ({"base": np.eye(4) > 0}, "base must hold real numbers"),
     ],
 )
 def test_panda_bad_construction(kwargs, match):
@@ -449,6 +461,10 @@ def test_fk_and_dual_bad_input():
         arm.fk([0, 0, 0, -1, 0, np.inf, 0])
     with pytest.raises(ValueError, match="finger"):
         arm.urdf_cfg(arm.q_default, finger=0.05)
+    with pytest.raises(ValueError, match="finger must be an array of real numbers"):
+        arm.urdf_cfg(arm.q_default, finger="a")
+    with pytest.raises(ValueError, match="q contains NaN or inf"):
+        arm.urdf_cfg(np.full(7, np.nan))
     rig = DualArm()
     right, left = paths.grasp_poses(paths.transport(20))
     with pytest.raises(ValueError, match="differ in length"):
@@ -495,3 +511,25 @@ def test_absurdly_far_targets_are_unreachable_not_overflowing(far):
     assert np.isfinite(res.position_error[3]) and res.position_error[3] > 0.5 * abs(far)
     assert_allclose(res.q[:3], near.q[:3])
     assert np.all((res.q >= arm.lower) & (res.q <= arm.upper))
+
+
+def test_huge_quaternion_components_are_normalised():
+    """A quaternion with components past 1e154 (its squared norm overflows) is still made a
+    unit quaternion: once it became zero, and the arm was sent upside down and reported ok."""
+    arm = Panda()
+    t = arm.targets([[0.5, 0.0, 0.4, 0.0, 1e200, 0.0, 0.0], [0.5, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]])
+    assert_allclose(t[0], t[1])
+    res = arm.ik_path([[0.5, 0.0, 0.4, 0.0, 1e200, 0.0, 0.0]], warm_start=False)
+    assert res.all_ok and quat_angle(res.pose[0, 3:], [0.0, 1.0, 0.0, 0.0]) < 1e-3
+
+
+def test_a_reachable_first_pose_does_not_depend_on_the_previous_call():
+    """Warm-started from a previous call whose first solution leads elsewhere (the tool turned
+    over), a reachable first pose is still reached: from the start configuration too, then the
+    restarts, as from scratch."""
+    arm = Panda()
+    good = [[0.5, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]]
+    assert arm.ik_path(good).all_ok
+    arm.ik_path([[0.5, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0]])  # the same length: the cache is used
+    warm = arm.ik_path(good)
+    assert warm.all_ok, (warm.position_error, warm.rotation_error)
