@@ -977,6 +977,8 @@ class TabApp:
 
     def _guide(self, direction: str, frame: int) -> None:
         s = self._session()
+        if s.task.name != "obstacle":  # (a click queued behind a switch to another task)
+            raise ValueError("guidance is part of the obstacle task")
         p = s.pred["main"]
         grid = p.S[:, 0]
         k = min(max(frame, 0), len(grid) - 1)

@@ -324,15 +324,21 @@ def prepare_writing_demos(d: datasets.Demos) -> tuple[datasets.Demos, str]:
     return datasets.Demos(ins, outs, **meta), note
 
 
+def _duration_scale(duration: float) -> float:
+    """``(2 / duration)^2``: inf (not an OverflowError) for a duration below ~1e-154."""
+    with np.errstate(over="ignore", divide="ignore"):
+        return float(np.square(np.float64(2.0) / duration))
+
+
 def _writing_kh(duration: float) -> float:
     # kh relative to the duration: 20 / s^2 for the 2 s letters
-    return 20.0 * (2.0 / duration) ** 2
+    return 20.0 * _duration_scale(duration)
 
 
 def _writing_kh_range(duration: float) -> tuple[float, float]:
     # KH_RANGE for the 2 s letters, scaled like the default: kh has units 1 / time^2, so demos
     # timed in ms or us need kh a million or a million million times smaller.
-    scale = (2.0 / duration) ** 2
+    scale = _duration_scale(duration)
     return KH_RANGE[0] * scale, KH_RANGE[1] * scale
 
 

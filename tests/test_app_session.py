@@ -114,6 +114,12 @@ def test_bad_actions_leave_the_session_unchanged(
             "few.csv",
             "at least 10",
         ),
+        (  # (2 / duration)^2 overflowed as a Python float: an OverflowError once
+            b"demo,t,x,y\n"
+            + b"".join(f"0,{i * 1e-300!r},{i},{i % 3}\n".encode() for i in range(12)),
+            "tiny.csv",
+            "last 1.1e-299 time units: too long or too short",
+        ),
     ],
 )
 def test_bad_uploads_are_rejected(content: bytes, name: str, message: str) -> None:

@@ -889,6 +889,31 @@ def test_guidance_at_the_last_frame_is_applied_at_the_last_valid_time(connect: A
     assert s.task.describe() and s.task.describe() in s.task.title  # the status line is not blank
 
 
+def test_guidance_queued_behind_a_switch_to_transport_is_refused_quietly(
+    connect: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A guidance click that waits behind a pick of the transport task (the buttons stay shown
+    until the rebuild): a message, no traceback (a KeyError once)."""
+    import logging
+
+    c, app = connect()
+    c.set_gui("Task", "obstacle")
+    assert wait_until(lambda: app.session.task.name == "obstacle", 60) and app.wait_idle(60)
+    release, posted = _hold_worker(app)
+    try:
+        c.set_gui("Task", "transport")
+        c.click("Guide", "up")
+        assert wait_until(lambda: posted == ["task", "guidance"], 30), posted
+    finally:
+        release.set()
+        del app.post
+    with caplog.at_level(logging.ERROR, logger="ikmp.app"):
+        assert wait_until(lambda: app.session.task.name == "transport", 90)
+        assert app.wait_idle(90)
+    assert app.errors == ["guidance is part of the obstacle task"], app.errors
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
 def test_malformed_gui_values_and_tab_close_are_quiet(
     connect: Any, demo_server: Any, caplog: pytest.LogCaptureFixture
 ) -> None:
