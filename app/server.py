@@ -82,6 +82,9 @@ PARAMS_DEBOUNCE_S = 0.5
 PARAMS_COMPLAIN_S = 1.5
 #: Commands that rebuild the models or the scene: posting one discards the drags not yet applied.
 REBUILDS = frozenset({"task", "letter", "method", "upload", "load", "replay", "html"})
+#: Commands after which the pickers (and, after a load or replay, the hyperparameter fields)
+#: show the session's values again: a pick refused or overtaken by another leaves none shown.
+PICKS = frozenset({"task", "letter", "method", "upload", "open", "load", "replay"})
 #: A pick still waiting in the queue is replaced by a newer pick of the same group.
 COALESCE = {"task": "task", "letter": "task", "method": "method"}
 #: Largest demonstration upload read (bytes): the writing task subsamples long demonstrations
@@ -281,6 +284,8 @@ class TabApp:
             self.error(
                 f"{what}: not done, the tab is {busy} a session (press Stop replay to stop it)"
             )
+            if what in PICKS:
+                self._show_session_values(fields=False)  # (the load or replay shows its own)
 
     def _on_drag(self, vid: int, pos: FloatArray, phase: str, handle: Any = None) -> None:
         with self._cv:
@@ -305,11 +310,16 @@ class TabApp:
     def _params_edited(self) -> None:
         """A hyperparameter field changed (event loop): apply after a pause in typing."""
         with self._cv:
-            if self._long is not None:
-                return
-            self._params_edit_t = time.monotonic()
-            self._params_due = self._params_edit_t + PARAMS_DEBOUNCE_S
-            self._cv.notify()
+            busy = self._long
+            if busy is None:
+                self._params_edit_t = time.monotonic()
+                self._params_due = self._params_edit_t + PARAMS_DEBOUNCE_S
+                self._cv.notify()
+        if busy is not None:  # (the fields show the session's values when it ends)
+            self.error(
+                f"hyperparameters: not applied, the tab is {busy} a session (press Stop replay "
+                "to stop it)"
+            )
 
     def _stop_pressed(self) -> None:
         with self._cv:
@@ -392,6 +402,8 @@ class TabApp:
                 kind, payload = job
                 if kind == "cmd":
                     self._guarded(payload[0], payload[1])
+                    if payload[0] in PICKS:
+                        self._show_session_values(fields=payload[0] in ("load", "replay"))
                 elif kind == "params":
                     self._guarded("params", self._apply_params_from_gui)
                 else:
@@ -935,6 +947,35 @@ class TabApp:
             + f", local models = {s.params.n_models}"
         )
 
+    def _show_session_values(self, fields: bool) -> None:
+        """Set the task, letter and method pickers to what the session uses, and with
+        ``fields`` the hyperparameter fields too: after a pick that was refused, overtaken by a
+        rebuild or made during a replay, the page shows what the model uses."""
+        s = self.session
+        if s is None or not self._alive:
+            return
+        if self.g_task.value != s.task.name:
+            self.g_task.value = s.task.name
+        label = getattr(s.task, "label", None)
+        if s.task.name == "writing" and label in self.g_letter.options:
+            if self.g_letter.value != label:
+                self.g_letter.value = label
+        if self.g_method.value != s.method:
+            self.g_method.value = s.method
+        if not fields or len(self._param_fields) != 2 * len(s.params.kh):
+            return
+        shown = []
+        for j, (h, label_j, _exact, _text, rng) in enumerate(self._param_fields):
+            val = s.params.kh[j // 2] if j % 2 == 0 else s.params.lam[j // 2]
+            text = _fmt(val)
+            if str(h.value) != text:
+                h.value = text
+            shown.append((h, label_j, val, text, rng))
+        self._param_fields = shown
+        if int(self.g_nm.value) != s.params.n_models:
+            self.g_nm.value = s.params.n_models
+        self._param_problem(None)
+
     def _param_problem(self, msg: str | None) -> None:
         """Show (or clear) what is wrong with the hyperparameter fields, without touching them."""
         if msg == self._param_msg:
@@ -967,6 +1008,14 @@ class TabApp:
     def _add_at(self, t: float) -> None:
         s = self._session()
         name = "right" if "right" in s.task.tracks else "main"
+        # Eq. (5) would make a point this close replace the one there (hidden, its gizmo dead).
+        zeta = 0.5 * float(np.min(np.diff(s.task.tracks[name].ref.s[:, 0])))
+        for vid, v in s.via.items():
+            if v.track == name and abs(float(v.s[0]) - t) < zeta:
+                raise ValueError(
+                    f"via-point {vid} is already at t = {float(v.s[0]):g} s: drag it, or delete "
+                    "it first (a second one there would replace it, eq. 5)"
+                )
         y = s.mean_at(name, t)
         self._act({"type": "add", "track": name, "s": [t], "y": y.tolist()})
 

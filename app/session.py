@@ -88,6 +88,14 @@ class TrackModel:
         self.track = track
         self.method = method
         ref = track.ref
+        #: Vector outputs are learned about the reference's average output, not the origin:
+        #: eq. (1)'s regularisation pulls the adapted mean towards 0 by an amount that grows
+        #: with the outputs' distance from it (demos uploaded around x = 100 came out 35 mm off
+        #: their own reference on the board). Pose tracks keep their chart's outputs.
+        self.offset: FloatArray | float = 0.0
+        if not track.is_pose:
+            self.offset = np.asarray(ref.mu.mean(axis=0), dtype=np.float64)
+            ref = ikmp.ReferenceTrajectory(ref.s, ref.mu - self.offset, ref.sigma)
         base: Any
         if method == "ProMP":
             if track.is_pose or not track.time_input:
@@ -97,7 +105,8 @@ class TrackModel:
                 )
             from ikmp.baselines import ProMP
 
-            base = ProMP(track.demo_inputs, track.demo_outputs, n_points=ref.n_points)
+            outputs = [o - self.offset for o in track.demo_outputs]
+            base = ProMP(track.demo_inputs, outputs, n_points=ref.n_points)
         elif method == "KMP":
             base = ikmp.KMP(ref, kh=kh, lambda_mean=lam)
         elif method == "iKMP":
@@ -116,14 +125,14 @@ class TrackModel:
             self.model = base
 
     def add(self, s: FloatArray, y: FloatArray) -> int:
-        return int(self.model.add_via_point(s, y))
+        return int(self.model.add_via_point(s, y - self.offset))
 
     def add_many(self, S: FloatArray, Y: FloatArray) -> list[int]:
         """Several points, all or nothing, in one update (``add_via_points``)."""
-        return [int(i) for i in self.model.add_via_points(S, Y)]
+        return [int(i) for i in self.model.add_via_points(S, Y - self.offset)]
 
     def move(self, mid: int, y: FloatArray) -> None:
-        self.model.move_via_point(mid, y)
+        self.model.move_via_point(mid, y - self.offset)
 
     def remove_many(self, mids: list[int]) -> None:
         """Several points, all or nothing, in one update (``remove_via_points``)."""
@@ -143,7 +152,7 @@ class TrackModel:
     def _out(self, mean: FloatArray) -> FloatArray:
         if self.track.is_pose:
             return np.asarray(self.model.chart.from_tangent(mean), dtype=np.float64)
-        return mean
+        return mean + self.offset
 
     def predict(self, S: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Mean (Q, Dout) and standard deviation per output (Q, Dout) (0 for quaternions).
@@ -431,6 +440,10 @@ class Session:
         if record:
             for a in recorded:
                 self.log.append({"t": round(self.now() if t is None else t, 4), **a})
+        if t is not None and t > self.now():
+            # A recorded time (a load or replay): the clock goes on from it, so that the actions
+            # after a load are recorded after the loaded ones (a replay keeps their order).
+            self.t0 = time.monotonic() - t
         self.refresh(full=change.kind != "move")
         if kind in BUILDS:
             self.timing.build_ms = upd
@@ -702,21 +715,34 @@ class Session:
             "final": {k: v.tolist() for k, v in self.trajectories().items()},
         }
 
+    def shown_mean(self, name: str) -> FloatArray:
+        """Track ``name``'s adapted mean as the scene shows it: the right arm's with the hand
+        perturbation added to its positions (the pose the left arm's model takes as input)."""
+        mean = self.pred[name].mean
+        if name == "right" and self.perturbation.any():
+            mean = mean.copy()
+            mean[:, :3] += self.perturbation
+        return mean
+
     def export_json(self) -> dict[str, Any]:
-        """The adapted trajectories with their inputs and names."""
+        """The adapted trajectories with their inputs and names, as shown (:meth:`shown_mean`;
+        the transport task's hand perturbation, m, is recorded beside them)."""
         out: dict[str, Any] = {"task": self.task.name, "method": self.method, "tracks": {}}
+        if self.task.name == "transport":
+            out["perturbation"] = self.perturbation.tolist()
         for name, p in self.pred.items():
             tr = self.task.tracks[name]
             out["tracks"][name] = {
                 "input": p.S.tolist(),
                 "output_names": list(tr.output_names),
-                "mean": p.mean.tolist(),
+                "mean": self.shown_mean(name).tolist(),
                 "std": p.std.tolist(),
             }
         return out
 
     def export_csv(self) -> str:
-        """The adapted trajectories as CSV: the first track's input, then every track's mean."""
+        """The adapted trajectories as CSV: the first track's input, then every track's mean as
+        shown (:meth:`shown_mean`)."""
         names = list(self.pred)
         first = self.pred[names[0]]
         cols = ["t" if self.task.tracks[names[0]].time_input else "s"]
@@ -724,7 +750,7 @@ class Session:
         for n in names:
             prefix = "" if n == "main" else f"{n}_"
             cols += [prefix + c for c in self.task.tracks[n].output_names]
-            blocks.append(self.pred[n].mean)
+            blocks.append(self.shown_mean(n))
         data = np.hstack(blocks)
         lines = [",".join(cols)] + [",".join(f"{x:.9g}" for x in row) for row in data]
         return "\n".join(lines) + "\n"

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+import ikmp
 from app import tasks as T
 from app.session import (
     VERSION,
@@ -885,3 +886,77 @@ def test_a_basket_failing_otherwise_rebuilds_the_previous_points(
         assert_allclose(s.pred[k].std, std, rtol=0, atol=1e-9)
     s.apply({"type": "basket", "which": "bottom"})
     assert list(s.via) == list(range(before[2], before[2] + 6))
+
+
+def _csv_rows(text: str) -> tuple[list[str], np.ndarray]:
+    lines = text.splitlines()
+    return lines[0].split(","), np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]])
+
+
+def test_downloads_hold_the_trajectories_as_shown(writing: Session) -> None:
+    """The CSV and JSON downloads: the adapted means as the scene shows them, to the CSV's nine
+    digits; for the transport task the right arm's positions include the hand perturbation
+    (the left arm's input), which the JSON records (once the right arm's plan without it)."""
+    cols, rows = _csv_rows(writing.export_csv())
+    assert cols == ["t", "x", "y"]
+    p = writing.pred["main"]
+    assert_allclose(rows[:, 0], p.S[:, 0], rtol=1e-8)
+    assert_allclose(rows[:, 1:], p.mean, rtol=1e-8, atol=1e-12)
+    doc = writing.export_json()
+    assert_allclose(doc["tracks"]["main"]["mean"], p.mean, rtol=0, atol=0)
+    assert "perturbation" not in doc
+    s = Session(task="transport")
+    delta = [0.0, 0.1, 0.05]
+    s.apply({"type": "perturb", "delta": delta})
+    cols, rows = _csv_rows(s.export_csv())
+    assert cols[1:4] == ["right_x", "right_y", "right_z"]
+    hand = s.pred["right"].mean[:, :3] + np.array(delta)
+    assert_allclose(rows[:, 1:4], hand, rtol=1e-8, atol=1e-9)
+    doc = s.export_json()
+    assert doc["perturbation"] == delta
+    right, left = doc["tracks"]["right"], doc["tracks"]["left"]
+    assert_allclose(np.array(left["input"])[:, :3], np.array(right["mean"])[:, :3], atol=1e-15)
+    assert_allclose(np.array(left["mean"]), s.pred["left"].mean, atol=0)
+
+
+def test_actions_after_a_load_are_recorded_after_the_loaded_ones() -> None:
+    """A loaded session's clock goes on from its last recorded time (it restarted at 0 once, so
+    a replay at recorded speed played everything after the load in one burst)."""
+    from app.session import parse_session, read_session_file, replay_actions
+
+    doc = parse_session(read_session_file(ROOT / "static" / "example-writing.json"))
+    last = max(a["t"] for a in doc["actions"])
+    assert last > 1.0
+    s = replay_actions(doc)
+    s.apply({"type": "add", "track": "main", "s": [0.5], "y": [0.0, 0.0]})
+    times = [a["t"] for a in s.log]
+    assert times[-1] >= last and times == sorted(times)
+
+
+@pytest.mark.parametrize("method", ["KMP", "iKMP", "MiKMP", "ProMP"])
+def test_a_track_adapts_alike_wherever_its_outputs_sit(writing: Session, method: str) -> None:
+    """The same demonstrations shifted by (100, -50): every method's adapted trajectory and
+    via-points shift with them (the outputs are learned about their average; eq. (1)'s pull
+    towards 0 once put an upload around x = 100 35 mm off its own reference)."""
+    from dataclasses import replace
+
+    from app.session import TrackModel
+
+    tr = writing.task.tracks["main"]
+    c = np.array([100.0, -50.0])
+    ref = tr.ref
+    moved = replace(
+        tr,
+        ref=ikmp.ReferenceTrajectory(ref.s, ref.mu + c, ref.sigma),
+        demo_outputs=[o + c for o in tr.demo_outputs],
+    )
+    a, b = (TrackModel(t, method, 20.0, 1.0, 4) for t in (tr, moved))
+    y = ref.mu[120] + [0.1, -0.2]
+    ia, ib = a.add(ref.s[120], y), b.add(ref.s[120], y + c)
+    a.move(ia, y + 0.05)
+    b.move(ib, y + 0.05 + c)
+    ma, sa = a.predict(ref.s)
+    mb, sb = b.predict(ref.s)
+    assert_allclose(mb - c, ma, atol=1e-9)
+    assert_allclose(sb, sa, atol=1e-12)
+    assert_allclose(b.predict_mean(ref.s[[120]])[0], y + 0.05 + c, atol=1e-3)

@@ -652,6 +652,75 @@ def test_stop_replay_keeps_every_action(connect: Any) -> None:
     assert app.errors == []
 
 
+def test_pickers_and_fields_show_what_the_session_uses(connect: Any) -> None:
+    """A refused method pick, a method picked while a letter is being built, and a task pick
+    and a kh typed during a replay: afterwards the pickers and fields show the session's values
+    (the page once kept showing ProMP, MiKMP, or a kh the model never used)."""
+    c, app = connect()
+    letter = next(o for o in app.g_letter.options if not o.startswith("LASA") and o != "G")
+    release, posted = _hold_worker(app)
+    try:
+        c.set_gui("Letter", letter)
+        c.set_gui("Method", "KMP")
+        assert wait_until(lambda: posted == ["letter", "method"], 30), posted
+    finally:
+        release.set()
+        del app.post
+    assert wait_until(lambda: app.session.task.label == letter, 60) and app.wait_idle(60)
+    assert app.session.method == "KMP" and app.g_method.value == "KMP"
+    c.set_gui("Task", "transport")
+    assert wait_until(lambda: app.session.task.name == "transport", 90) and app.wait_idle(90)
+    c.set_gui("Method", "ProMP")
+    assert wait_until(lambda: any("ProMP" in e for e in app.errors), 30) and app.wait_idle(30)
+    assert app.session.method == "KMP" and app.g_method.value == "KMP"
+    c.set_gui("Task", "writing")
+    assert wait_until(lambda: app.session.task.name == "writing", 60) and app.wait_idle(60)
+    n = len(app.session.via)
+    taken = [float(v.s[0]) for v in app.session.via.values()]
+    free = [k / 10 for k in range(1, 19) if min(abs(k / 10 - x) for x in taken) > 0.05]
+    for t in free[:3]:
+        c.set_gui("Input time", t)
+        assert wait_until(lambda t=t: abs(app.g_time.value - t) < 1e-9)
+        c.click("Add via-point at this time")
+        assert wait_until(lambda n=n: len(app.session.via) > n, 20), app.errors
+        assert app.wait_idle(20)
+        n = len(app.session.via)
+        time.sleep(0.6)  # recorded 0.6 s apart: the replay at 1x takes that long
+    kh = app.session.params.kh
+    errors = len(app.errors)
+    c.set_gui("Replay speed", "1x")
+    assert wait_until(lambda: app.g_speed.value == "1x")
+    c.click("Replay this session")
+    assert wait_until(lambda: app._long == "replaying", 20)
+    c.set_gui("Task", "obstacle")
+    c.set_gui("kh", "33")
+    assert wait_until(lambda: app._long is None, 60) and app.wait_idle(60)
+    new = app.errors[errors:]
+    assert any(e.startswith("task: not done, the tab is replaying") for e in new), new
+    assert any(e.startswith("hyperparameters: not applied, the tab is replaying") for e in new)
+    assert app.session.task.name == "writing" and app.g_task.value == "writing"
+    assert app.session.params.kh == kh and app.g_kh[0].value == f"{kh[0]:.6g}"
+
+
+def test_a_second_via_point_at_the_same_time_is_refused(connect: Any) -> None:
+    """Add twice at one time: the second would replace the first (eq. 5), whose gizmo would
+    then move nothing; it is refused with a message instead."""
+    c, app = connect()
+    c.set_gui("Input time", 1.0)
+    assert wait_until(lambda: abs(app.g_time.value - 1.0) < 1e-9)
+    n = len(app.session.via)
+    c.click("Add via-point at this time")
+    assert wait_until(lambda: len(app.session.via) == n + 1, 20) and app.wait_idle(20)
+    vid = max(app.session.via)
+    c.click("Add via-point at this time")
+    assert wait_until(lambda: any("already at t = 1 s" in e for e in app.errors), 20), app.errors
+    assert app.wait_idle(20) and len(app.session.via) == n + 1
+    assert app.errors == [
+        f"via-point {vid} is already at t = 1 s: drag it, or delete it first (a second one "
+        "there would replace it, eq. 5)"
+    ]
+
+
 def test_a_drag_in_flight_is_not_applied_to_the_next_task(connect: Any) -> None:
     from app.session import Session
 
