@@ -325,7 +325,8 @@ class KMPBase(OnReference):
         Scale of the predicted covariance in eq. (1).
     zeta : float or None
         Replacement threshold of eq. (5), in input units; ``None`` is half the smallest distance
-        between two reference inputs.
+        between two reference inputs, less :data:`ikmp.viapoints.ZETA_MARGIN` of it (see
+        :func:`ikmp.viapoints.default_zeta`); ``inf`` replaces the nearest point always.
     """
 
     def __init__(

@@ -100,7 +100,8 @@ class MixtureKMP(OnReference):
         ``"uniform"`` splits ``L`` in order into consecutive parts as :func:`numpy.array_split`;
         ``"random"`` partitions it at random (seeded by ``random_state``).
     parallel : bool
-        Run the local models on a thread pool (BLAS releases the GIL).
+        Run the local models on a thread pool (BLAS releases the GIL; slower than in turn on
+        2 cores at the paper's sizes, see the README's known limits).
     local : {"instant", "batch"}
         :class:`~ikmp.InstantKMP` local models (MiKMP) or :class:`~ikmp.KMP` ones (the paper's
         "mixture of KMPs" baseline).

@@ -28,7 +28,7 @@ def test_library_example_runs(
     exec(compile(_library_blocks()[0], "README.md", "exec"), namespace)
     mean, cov = namespace["mean"], namespace["cov"]
     assert mean.shape == (200, 2) and cov.shape == (200, 2, 2)  # type: ignore[attr-defined]
-    assert float(capsys.readouterr().out) < 1e-5  # "~1e-7: the via-point is met"
+    assert float(capsys.readouterr().out) < 1e-5  # README: "~8e-7 (as a direct solve): met"
     assert namespace["m"].n_points == 200  # type: ignore[attr-defined]  # "replaces that point"
     assert namespace["own"].n_demos == 2  # type: ignore[attr-defined]
 
