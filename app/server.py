@@ -61,10 +61,12 @@ log = logging.getLogger("ikmp.app")
 REPLAY_SPEEDS = ("1x", "4x", "16x", "instant")
 
 #: Arrow keys press the guidance buttons (viser has no keyboard API: a tiny handler installed by
-#: an image's onerror; it only clicks the page's own "up/down/left/right" buttons).
+#: an image's onload; it only clicks the page's own "up/down/left/right" buttons).
 GUIDANCE_KEYS = (
-    "<small>Keys: arrow up / down / left / right.</small>"
-    '<img src="x:" alt="" style="display:none" onerror="'
+    "<small>Keys: arrow up / down / left / right (after a menu, click the 3-D view first).</small>"
+    # (a valid 1x1 GIF whose onload installs the handler: a failing src logged a console error)
+    '<img src="data:image/gif;base64,R0lGODlhAQABAIAAAAAAAP///yH5BAEAAAAALAAAAAABAAEAAAIBRAA7"'
+    ' alt="" style="display:none" onload="'
     "if(!window.__ikmpKeys){window.__ikmpKeys=1;document.addEventListener('keydown',function(e){"
     "var m={ArrowUp:'up',ArrowDown:'down',ArrowLeft:'left',ArrowRight:'right'}[e.key];"
     "var t=e.target&&e.target.tagName;if(!m||t==='INPUT'||t==='TEXTAREA')return;"
@@ -240,6 +242,8 @@ class TabApp:
         self._param_msg: str | None = None
         self._param_note: Any = None
         self._param_fields: list[tuple[Any, str, float, str, tuple[float, float]]] = []
+        #: The y range of each chart, by (track, output): see _plot_y_range.
+        self._plot_ranges: dict[tuple[str, int], tuple[float, float]] = {}
         self.ready = threading.Event()
         self._gui_task: list[Any] = []
         self._plots: dict[tuple[str, int], Any] = {}
@@ -691,7 +695,7 @@ class TabApp:
                     h = gui.add_uplot(
                         (x, z, z, z, z, z),
                         (
-                            uplot.Series(label="t" if tr.time_input else "index"),
+                            uplot.Series(label="t"),  # (the left arm over the right's time)
                             uplot.Series(label="reference", stroke="#4670c8", dash=(4.0, 4.0)),
                             uplot.Series(label="adapted", stroke="#dc2828", width=2),
                             uplot.Series(label="-2σ", stroke="rgba(120,160,235,0.6)"),
@@ -704,11 +708,12 @@ class TabApp:
                             ),
                         ),
                         bands=(uplot.Band(series=(4, 3), fill="rgba(120,160,235,0.25)"),),
-                        scales={"x": uplot.Scale(time=False, auto=True)},
+                        scales={"x": uplot.Scale(time=False, auto=True)},  # (y: _update_plots)
                         title=title,
                         aspect=2.0,
                     )
                     self._plots[(name, d)] = h
+                    self._plot_ranges.pop((name, d), None)
                     self._gui_task.append(h)
         self._update_plots()
 
@@ -721,6 +726,9 @@ class TabApp:
         return np.asarray(right.ref.s[:, 0], dtype=np.float64)  # left: plotted over the time grid
 
     def _update_plots(self) -> None:
+        """Every chart's data: reference, adapted mean as shown (:meth:`Session.shown_mean`),
+        its +-2 sigma band and the via-points (NaN elsewhere); quaternion components of a
+        via-point are drawn on the adapted mean's side (q and -q are the same rotation)."""
         s = self.session
         if s is None:
             return
@@ -734,13 +742,45 @@ class TabApp:
                 ref = np.asarray(tr.ref.mu[:, d])
             if len(ref) != len(x):
                 ref = np.full(len(x), np.nan)
-            mean, sd = p.mean[:, d], p.std[:, d]
+            shown = s.shown_mean(name)
+            mean, sd = shown[:, d], p.std[:, d]
             via = np.full(len(x), np.nan)
             if tr.time_input:
                 for v in s.via.values():
                     if v.track == name:
-                        via[int(np.argmin(np.abs(x - v.s[0])))] = v.y[d]
-            h.data = (x, ref, mean, mean - 2 * sd, mean + 2 * sd, via)
+                        k = int(np.argmin(np.abs(x - v.s[0])))
+                        y = v.y
+                        if tr.is_pose and d >= 3 and float(y[3:] @ shown[k, 3:]) < 0.0:
+                            y = -y
+                        via[k] = y[d]
+            cols = (ref, mean, mean - 2 * sd, mean + 2 * sd, via)
+            self._plot_y_range((name, d), h, np.concatenate(cols))
+            h.data = (x, *cols)
+
+    def _plot_y_range(self, key: tuple[str, int], h: Any, ys: FloatArray) -> None:
+        """A fixed y range for chart ``h`` around the finite values ``ys``, changed only when
+        they leave it or fill under half of it (each change rebuilds the chart in the page).
+
+        uPlot's own auto range starts from a series' first value and is NaN when that is NaN
+        (the via-point series mostly is): every chart without a via-point at its first time
+        came out blank.
+        """
+        fin = ys[np.isfinite(ys)]
+        if not fin.size:
+            return
+        lo, hi = float(fin.min()), float(fin.max())
+        span = max(hi - lo, 1e-6 * max(1.0, abs(lo), abs(hi)))
+        old = self._plot_ranges.get(key)
+        if old is not None and old[0] <= lo and hi <= old[1] and old[1] - old[0] <= 2.5 * span:
+            return
+        new = (lo - 0.1 * span, hi + 0.1 * span)
+        self._plot_ranges[key] = new
+        from viser import uplot
+
+        h.scales = {
+            "x": uplot.Scale(time=False, auto=True),
+            "y": uplot.Scale(auto=False, range=new),
+        }
 
     def _refresh_selected(self) -> None:
         s = self._session()

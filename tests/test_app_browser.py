@@ -84,6 +84,34 @@ def test_screenshot_is_not_blank(page: Any) -> None:
     assert dark > 0.02, (std, dark)  # robot, board and trajectories drawn
 
 
+CHARTS = """() => {
+  const reg = (window.__viserTestpoints || {}).uplots || {};
+  return Object.values(reg).map(({chart}) => ({
+    title: chart.root.querySelector('.u-title')?.textContent || '',
+    min: chart.scales.y?.min, max: chart.scales.y?.max,
+    n: chart.data[0].length, mean: Array.from(chart.data[2]).slice(0, 3),
+  }));
+}"""
+
+
+def test_every_chart_has_a_finite_y_range_around_its_data(page: Any) -> None:
+    """The uPlot charts (x and y of the letter): a finite y range holding the adapted mean. The
+    via-point series is NaN but at its points, and uPlot's own range came out NaN from it:
+    the charts were blank."""
+    page.evaluate("() => document.querySelectorAll('.u-wrap').forEach(e => e.scrollIntoView())")
+    page.wait_for_function(
+        "() => Object.keys((window.__viserTestpoints||{}).uplots||{}).length >= 2", timeout=60_000
+    )
+    charts = page.evaluate(CHARTS)
+    assert {c["title"] for c in charts} >= {"x", "y"}, charts
+    mean = page.app.session.pred["main"].mean
+    for c in charts:
+        d = "xy".index(c["title"])
+        assert np.isfinite(c["min"]) and np.isfinite(c["max"]) and c["min"] < c["max"], c
+        assert c["min"] <= mean[:, d].min() and mean[:, d].max() <= c["max"], c
+        assert c["n"] == len(mean)
+
+
 def test_a_mouse_drag_on_a_gizmo_changes_the_trajectory(page: Any) -> None:
     app = page.app
     s = app.session
@@ -193,3 +221,39 @@ def test_exported_replay_plays_without_a_server(chromium: Any, connect: Any, tmp
         )
     finally:
         pg.close()
+
+
+def test_arrow_keys_guide_the_obstacle_task_and_the_console_stays_clean(
+    chromium: Any, demo_server: Any
+) -> None:
+    """The arrow keys press the guidance buttons (a handler the page installs from an image's
+    onload; its failing image once logged a console error on every load)."""
+    errors: list[str] = []
+    before = set(demo_server.apps)
+    pg = chromium.new_page()
+    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        pg.goto(f"http://127.0.0.1:{demo_server.port}")
+        pg.wait_for_function(READY, timeout=120_000)
+        app = demo_server.apps[(set(demo_server.apps) - before).pop()]
+        assert app.wait_idle(60)
+        app.post("task", lambda: app._open_task("obstacle", None))
+        pg.wait_for_function(
+            "() => Object.keys(window.__viserMutable.nodeRefFromName)"
+            ".some(n => n.startsWith('/task/obstacles/'))",
+            timeout=120_000,
+        )
+        assert app.wait_idle(60) and app.session.task.name == "obstacle"
+        pg.wait_for_function("() => window.__ikmpKeys === 1", timeout=30_000)
+        n = len(app.session.via)
+        pg.mouse.click(300, 400)  # the 3-D view has the focus
+        pg.keyboard.press("ArrowUp")
+        t_end = time.monotonic() + 30
+        while len(app.session.via) < n + 2 and time.monotonic() < t_end:
+            time.sleep(0.1)
+        assert len(app.session.via) == n + 2
+        assert app.session.log[-1]["direction"] == "up"
+    finally:
+        pg.close()
+    assert errors == [], errors
