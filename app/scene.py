@@ -323,7 +323,7 @@ class SceneView:
         task = session.task
         with self.client.atomic(), np.errstate(all="ignore"):
             for name, p in session.pred.items():
-                P = task.world(name, p.mean)
+                P = task.world(name, session.shown_mean(name))  # (the hand's perturbation too)
                 col = LEFT_COLOR if name == "left" else ADAPTED_COLOR
                 self.adapted[name] = sc.add_line_segments(
                     f"/traj/{name}/adapted", segments(P), col, thickness=0.006
@@ -369,10 +369,10 @@ class SceneView:
         """Fast path of a drag: new points of the adapted means (and the other gizmos' poses)."""
         task = session.task
         with self.client.atomic(), np.errstate(all="ignore"):
-            for name, p in session.pred.items():
+            for name in session.pred:
                 h = self.adapted.get(name)
                 if h is not None:
-                    h.points = segments(task.world(name, p.mean))
+                    h.points = segments(task.world(name, session.shown_mean(name)))
 
     def show_frame(self, session: Session, k: int, qs: dict[str, FloatArray] | None) -> None:
         """Robot(s) and cursor at frame ``k`` of the adapted trajectory."""
@@ -383,9 +383,7 @@ class SceneView:
             return
         k = int(np.clip(k, 0, len(p.mean) - 1))
         name = "right" if "right" in session.pred else "main"
-        pos = session.task.world(name, p.mean[k : k + 1])[0]
-        if name == "right":
-            pos = pos + session.perturbation
+        pos = session.task.world(name, session.shown_mean(name)[k : k + 1])[0]
         with self.client.atomic():
             if self.cursor is not None:
                 self.cursor.position = tuple(pos)

@@ -75,6 +75,8 @@ GUIDANCE_KEYS = (
     'if(b){b.click();e.preventDefault();e.stopPropagation();}},true);}">'
 )
 PLAY_FPS = 20.0
+#: Where a download arrives: viser offers each file as a link in a notification.
+DOWNLOAD_LINK = "the browser saves it from the link in the notification (top left)"
 
 #: Hyperparameter fields are applied this long after their last change (s): the page sends every
 #: keystroke, and "0" on the way to "0.5" must neither refit nor be refused.
@@ -214,7 +216,7 @@ class TabApp:
         self._commands: collections.deque[tuple[str, Callable[[], None]]] = collections.deque()
         #: vid -> (position, phase, gizmo handle, generation)
         self._drags: dict[int, tuple[FloatArray, str, Any, int]] = {}
-        self._perturb: tuple[FloatArray, int] | None = None
+        self._perturb: tuple[FloatArray, int, str] | None = None
         self._gen = 0  # bumped by every rebuild (see the module docstring)
         self._params_due: float | None = None  # when the edited hyperparameters are applied
         self._params_edit_t = 0.0  # time of the last keystroke in a hyperparameter field
@@ -308,7 +310,10 @@ class TabApp:
         with self._cv:
             if self._long is not None or self.replaying:
                 return
-            self._perturb = (pos, self._gen)
+            old = self._perturb
+            if old is not None and old[2] == "end":
+                phase = "end"  # keep the end of a drag (its full refresh)
+            self._perturb = (pos, self._gen, phase)
             self._cv.notify()
 
     def _params_edited(self) -> None:
@@ -451,8 +456,12 @@ class TabApp:
     def _notify(self, title: str, msg: str, status: str, color: Literal["red", "yellow"]) -> None:
         try:
             self.status.content = status
-            self.client.add_notification(
-                title, msg, color=color, auto_close_seconds=10.0, with_close_button=True
+            self.client.add_notification(  # (plain text: no Markdown in notifications)
+                title,
+                msg.replace("`", ""),
+                color=color,
+                auto_close_seconds=10.0,
+                with_close_button=True,
             )
         except Exception:  # the tab closed meanwhile: nobody to tell
             pass
@@ -784,7 +793,13 @@ class TabApp:
 
     def _refresh_selected(self) -> None:
         s = self._session()
-        opts = tuple(f"{vid}: {v.track} s={v.s[0]:.2f}" for vid, v in s.via.items()) or ("none",)
+
+        def label(vid: int, v: Any) -> str:
+            if s.task.tracks[v.track].time_input:
+                return f"{vid}: {v.track} t={v.s[0]:.2f} s"
+            return f"{vid}: {v.track} (at a right-arm pose)"  # (its input is a 7-D pose)
+
+        opts = tuple(label(vid, v) for vid, v in s.via.items()) or ("none",)
         self.g_select.options = opts
 
     def _readout(self, extra: dict[str, float] | None = None) -> None:
@@ -1127,7 +1142,9 @@ class TabApp:
         self._after_model(full=ends, fast=not ends)
         self.drag_times.append(_ms(t0))
 
-    def _apply_perturb(self, pos: FloatArray, gen: int) -> None:
+    def _apply_perturb(self, pos: FloatArray, gen: int, phase: str = "update") -> None:
+        """The hand gizmo at ``pos``: the fast redraw while it moves, the full one (the left
+        arm's band around its moved mean, the whole joint paths) when the drag ends."""
         s = self.session
         if s is None or "right" not in s.pred or gen != self._gen:
             return
@@ -1139,7 +1156,8 @@ class TabApp:
         if np.linalg.norm(delta) > 0.3:
             delta *= 0.3 / np.linalg.norm(delta)
         s.apply({"type": "perturb", "delta": delta.tolist()})
-        self._after_model(full=False, fast=True)
+        end = phase == "end"
+        self._after_model(full=end, fast=not end)
 
     # ------------------------------------------------------------------ scene refresh
     def _after_model(self, full: bool, fast: bool = False) -> None:
@@ -1240,13 +1258,13 @@ class TabApp:
     def _download_csv(self) -> None:
         s = self._session()
         self.client.send_file_download(f"ikmp-{s.task.name}.csv", s.export_csv().encode())
-        self.info("CSV sent")
+        self.info(f"CSV sent: {DOWNLOAD_LINK}")
 
     def _download_json(self) -> None:
         s = self._session()
         data = json.dumps(s.export_json(), indent=1).encode()
         self.client.send_file_download(f"ikmp-{s.task.name}.json", data)
-        self.info("JSON sent")
+        self.info(f"JSON sent: {DOWNLOAD_LINK}")
 
     def _saved_names(self) -> tuple[str, ...]:
         """Sessions in the sessions folder, then the shipped examples (marked ``(shipped)``
@@ -1536,7 +1554,7 @@ class TabApp:
         if html is None:
             raise ValueError("this viser version cannot export HTML")
         self.client.send_file_download(f"ikmp-{s.task.name}-replay.html", html.encode())
-        self.info("Replay exported as a standalone HTML page")
+        self.info(f"Replay exported as a standalone HTML page: {DOWNLOAD_LINK}")
 
 
 class DemoServer:

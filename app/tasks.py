@@ -457,7 +457,8 @@ class ObstacleTask(Task):
         return out
 
     def opening(self) -> list[dict[str, Any]]:
-        """Two guidance events (up, then down), each giving the paper's two desired points."""
+        """Two guidance events (:attr:`guidance_dirs`, both up), each giving the paper's two
+        desired points."""
         return [
             {"type": "guidance", "direction": d, "at": t}
             for t, d in zip(self.guidance_times, self.guidance_dirs, strict=True)

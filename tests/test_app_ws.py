@@ -412,6 +412,14 @@ def test_transport_basket_and_hand_perturbation(connect: Any) -> None:
     # the left arm's model input is the perturbed right hand: its prediction responds
     assert np.abs(s.pred["left"].mean - left0).max() > 1e-3
     assert set(app.qs) == {"right", "left"}
+    # the drawn right-hand path, its charts and the exports are the perturbed one (the scene
+    # drew the plan without the perturbation once)
+    shown = s.task.world("right", s.shown_mean("right"))
+    assert_allclose(shown[frame], p, atol=1e-9)
+    seg = np.asarray(app.scene.adapted["right"].points)
+    assert_allclose(seg[:, 0], shown[:-1], atol=1e-6)
+    right_z = app._plots[("right", 2)].data[2]
+    assert_allclose(right_z, s.shown_mean("right")[:, 2], atol=1e-12)
     assert app.errors == []
 
 
