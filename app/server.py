@@ -1535,6 +1535,10 @@ class TabApp:
         data = json.dumps(s.to_json()).encode()
         conn = self.client._websock_connection
         self.replaying_instant = True  # the player stays still while recording
+        # The scene goes before the recording starts: a node removed and added again at the
+        # same recorded time vanished in the page's player once it looped or was scrubbed
+        # (the player hides nodes to restart and then applies that pair together).
+        self.scene.clear()
         rec = conn.get_message_serializer(
             filter=lambda m: getattr(m, "include_in_scene_serialization", False)
         )

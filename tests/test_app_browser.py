@@ -219,8 +219,27 @@ def test_exported_replay_plays_without_a_server(chromium: Any, connect: Any, tmp
                       .some(n => n.startsWith('/robots/main/'))""",
             timeout=120_000,
         )
+        # The robot's hand and the cursor play on past the end of the recording (it loops):
+        # the nodes the recording removed and added again at one time once vanished there.
+        seen = []
+        for _ in range(8):
+            seen.append(pg.evaluate(HAND_AND_CURSOR))
+            time.sleep(2.0)
+        assert all(p is not None for p in seen), seen
+        assert len({tuple(p[1]) for p in seen}) >= 4, seen  # the cursor moves
     finally:
         pg.close()
+
+
+HAND_AND_CURSOR = """() => {
+  const m = window.__viserMutable;
+  const n = Object.keys(m.nodeRefFromName).find(k => k.endsWith('panda_hand_tcp'));
+  const o = n && m.nodeRefFromName[n], c = m.nodeRefFromName['/traj/cursor'];
+  if (!o || !c) return null;
+  o.updateWorldMatrix(true, false);
+  const e = o.matrixWorld.elements;
+  return [[e[12], e[13], e[14]], c.position.toArray()].map(v => v.map(x => +x.toFixed(3)));
+}"""
 
 
 def test_arrow_keys_guide_the_obstacle_task_and_the_console_stays_clean(
