@@ -124,6 +124,18 @@ class TrackModel:
         else:
             self.model = base
 
+    def with_params(self, kh: float, lam: float, n_models: int) -> TrackModel:
+        """The same method with new hyperparameters, carrying the desired points under the same
+        ids (``clone``: the point set slot for slot, one refit, where adding the points again
+        could place them otherwise by eq. 5); ProMP takes none of them."""
+        new = TrackModel.__new__(TrackModel)
+        new.track, new.method, new.offset = self.track, self.method, self.offset
+        kw: dict[str, Any] = {} if self.method == "ProMP" else {"kh": kh, "lambda_mean": lam}
+        if self.method.startswith("MiKMP"):
+            kw["n_models"] = min(n_models, self.track.ref.n_points)
+        new.model = self.model.clone(**kw)
+        return new
+
     def add(self, s: FloatArray, y: FloatArray) -> int:
         return int(self.model.add_via_point(s, y - self.offset))
 
@@ -514,8 +526,15 @@ class Session:
     def _do_params(self, a: dict[str, Any]) -> tuple[Change, list[dict[str, Any]]]:
         raw = {k: a.get(k) for k in ("kh", "lam", "n_models")}
         params = T.check_params(raw, len(self.task.tracks), self.task.n_points, self.task.kh_ranges)
-        models, mids = self._build_models(self.task, self.method, params, self.via)
-        self._swap_models(models, mids)
+        models: dict[str, TrackModel] = {}
+        try:  # each track's model with the new values, its points and ids carried over
+            for i, (name, m) in enumerate(self.models.items()):
+                models[name] = m.with_params(params.kh[i], params.lam[i], params.n_models)
+        except Exception:
+            for m in models.values():
+                m.close()
+            raise
+        self._swap_models(models, dict(self.mids))
         self.params = params
         return Change("model"), [{"type": "params", **params.as_dict()}]
 

@@ -175,6 +175,40 @@ def test_method_and_params_refit_keeps_the_points() -> None:
         assert_allclose(p.mean[i], v.y, atol=2e-3)
 
 
+@pytest.mark.parametrize("method", ["KMP", "iKMP", "MiKMP", "ProMP"])
+def test_a_params_refit_keeps_the_point_set(method: str) -> None:
+    """A hyperparameter refit carries the models' point sets slot for slot (``clone``): after
+    a history eq. (5) cannot replay (a point in the appended slot of a removed one, which added
+    alone would replace a reference point), the same values predict as before and new ones as
+    a session that saw the same history with them."""
+
+    def history(s: Session) -> None:
+        ref = s.task.tracks["main"].ref
+        grid = ref.s[:, 0]
+        h = float(grid[1] - grid[0])
+        t7 = float(grid[70])
+        y = ref.mu[70]
+        s.apply({"type": "method", "method": method})
+        s.apply({"type": "add", "track": "main", "s": [t7 + 0.5 * h], "y": (y + 0.2).tolist()})
+        a = max(s.via)
+        s.apply({"type": "add", "track": "main", "s": [t7 + 0.45 * h], "y": (y - 0.2).tolist()})
+        s.apply({"type": "remove", "vid": a})
+
+    s = Session("writing")
+    history(s)
+    before = s.pred["main"].mean.copy()
+    p = s.params
+    s.apply({"type": "params", "kh": list(p.kh), "lam": list(p.lam), "n_models": p.n_models})
+    assert_allclose(s.pred["main"].mean, before, atol=1e-9)
+    # (the same division: a mixture's new n_models applies eq. (5) afresh, as documented)
+    s.apply({"type": "params", "kh": [35.0], "lam": [0.5], "n_models": p.n_models})
+    other = Session("writing")
+    other.apply({"type": "params", "kh": [35.0], "lam": [0.5], "n_models": p.n_models})
+    history(other)
+    assert_allclose(s.pred["main"].mean, other.pred["main"].mean, atol=1e-9)
+    assert_allclose(s.pred["main"].std, other.pred["main"].std, atol=1e-9)
+
+
 def test_obstacle_guidance_adds_the_papers_two_points() -> None:
     s = Session("obstacle")
     n = len(s.via)
