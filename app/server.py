@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 
 from . import session as S
 from . import tasks as T
-from .scene import WORKSPACE_MARGIN, SceneView
+from .scene import CAMERAS, WORKSPACE_MARGIN, SceneView
 from .session import (
     METHODS,
     Session,
@@ -1542,6 +1542,12 @@ class TabApp:
         rec = conn.get_message_serializer(
             filter=lambda m: getattr(m, "include_in_scene_serialization", False)
         )
+        cam = CAMERAS.get(s.task.name)
+        if cam is not None:  # the page opens on the task's view (else viser's far default)
+            from viser import _messages as vm
+
+            conn.queue_message(vm.SetCameraPositionMessage(tuple(cam[0]), initial=True))
+            conn.queue_message(vm.SetCameraLookAtMessage(tuple(cam[1]), initial=True))
         try:
             if not self._replay_bytes(data, "instant", record=rec):
                 self.info(self.status.content + "  \nNo HTML exported.")

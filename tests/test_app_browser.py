@@ -221,6 +221,9 @@ def test_exported_replay_plays_without_a_server(chromium: Any, connect: Any, tmp
         )
         # The robot's hand and the cursor play on past the end of the recording (it loops):
         # the nodes the recording removed and added again at one time once vanished there.
+        # it opens on the task's view (CAMERAS), not viser's default far one (3, 3, 3)
+        cam = pg.evaluate("() => window.__viserMutable.camera.position.toArray()")
+        assert float(np.linalg.norm(cam)) < 2.0, cam
         seen = []
         for _ in range(8):
             seen.append(pg.evaluate(HAND_AND_CURSOR))
