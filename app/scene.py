@@ -114,21 +114,23 @@ def band_strip(
 
 
 class RobotView:
-    """One Panda drawn with viser's ``ViserUrdf`` under ``/robots/<name>``."""
+    """One Panda drawn with viser's ``ViserUrdf`` under ``<root>/robots/<name>``."""
 
-    def __init__(self, client: Any, name: str, base: FloatArray, meshes: str) -> None:
+    def __init__(
+        self, client: Any, name: str, base: FloatArray, meshes: str, root: str = ""
+    ) -> None:
         from viser.extras import ViserUrdf
 
         self.name = name
         self.root = client.scene.add_frame(
-            f"/robots/{name}", position=tuple(base[:3]), show_axes=False
+            f"{root}/robots/{name}", position=tuple(base[:3]), show_axes=False
         )
         urdf = load_urdf(meshes)
         with URDF_LOCK:
             self.urdf = ViserUrdf(
                 client,
                 urdf,
-                root_node_name=f"/robots/{name}",
+                root_node_name=f"{root}/robots/{name}",
                 load_meshes=meshes == "visual",
                 load_collision_meshes=meshes == "collision",
                 collision_mesh_color_override=(0.85, 0.85, 0.9),
@@ -182,6 +184,11 @@ class SceneView:
         self.hand_active = False  # the user is dragging the hand gizmo: do not move it
         self._nodes: list[Any] = []
         self.workspace = (np.full(3, -SCENE_LIMIT), np.full(3, SCENE_LIMIT))
+        #: Prefix of every node name ("" in a live tab). A recorded replay that changes task
+        #: draws each scene after the first under a new root: viser's player lost the nodes
+        #: removed and added again under one name at one recorded time (see
+        #: ``TabApp._export_html``).
+        self.root = ""
 
     def clamp(self, p: FloatArray) -> tuple[FloatArray, bool]:
         """``p`` (3,) held inside :attr:`workspace`, and whether it had to be moved."""
@@ -231,11 +238,13 @@ class SceneView:
         if cam is not None:
             self.client.camera.position = cam[0]
             self.client.camera.look_at = cam[1]
-        self._nodes.append(sc.add_grid("/task/floor", width=2.0, height=2.0, plane="xy"))
+        self._nodes.append(
+            sc.add_grid(f"{self.root}/task/floor", width=2.0, height=2.0, plane="xy")
+        )
         if isinstance(task, T.WritingTask):
             self._nodes.append(
                 sc.add_box(
-                    "/task/board",
+                    f"{self.root}/task/board",
                     color=(245, 245, 240),
                     dimensions=(0.42, 0.42, 0.01),
                     position=tuple(T.BOARD_CENTER - np.array([0, 0, 0.006])),
@@ -244,7 +253,10 @@ class SceneView:
         elif isinstance(task, T.ObstacleTask):
             for i, (c, r) in enumerate(task.obstacles):
                 h = sc.add_icosphere(
-                    f"/task/obstacles/{i}", radius=r, color=OBSTACLE_COLOR, position=tuple(c)
+                    f"{self.root}/task/obstacles/{i}",
+                    radius=r,
+                    color=OBSTACLE_COLOR,
+                    position=tuple(c),
                 )
                 self.obstacles.append(h)
                 self._nodes.append(h)
@@ -254,7 +266,7 @@ class SceneView:
                 for key, c in ev.items():
                     self._nodes.append(
                         sc.add_box(
-                            f"/task/{which}_{key}",
+                            f"{self.root}/task/{which}_{key}",
                             color=col,
                             dimensions=(0.2, 0.3, 0.01),
                             position=tuple(c - np.array([0, 0, 0.05])),
@@ -264,7 +276,9 @@ class SceneView:
         # demonstrations: one batched node
         segs = [segments(P) for P in task.demo_lines()]
         self._nodes.append(
-            sc.add_line_segments("/traj/demos", np.concatenate(segs), DEMO_COLOR, thickness=0.0015)
+            sc.add_line_segments(
+                f"{self.root}/traj/demos", np.concatenate(segs), DEMO_COLOR, thickness=0.0015
+            )
         )
         for name, tr in task.tracks.items():
             if tr.is_pose:
@@ -273,13 +287,15 @@ class SceneView:
                 ref_y = np.asarray(tr.ref.mu)
             self._nodes.append(
                 sc.add_line_segments(
-                    f"/traj/{name}/reference",
+                    f"{self.root}/traj/{name}/reference",
                     segments(task.world(name, ref_y)),
                     REF_COLOR,
                     thickness=0.003,
                 )
             )
-        self.cursor = sc.add_icosphere("/traj/cursor", radius=0.012, color=(20, 160, 60))
+        self.cursor = sc.add_icosphere(
+            f"{self.root}/traj/cursor", radius=0.012, color=(20, 160, 60)
+        )
         self._nodes.append(self.cursor)
         self.update_model(session)
         # robots last (the slow part)
@@ -288,9 +304,9 @@ class SceneView:
 
         if isinstance(task, T.TransportTask):
             for arm, base in (("right", robots.RIGHT_BASE), ("left", robots.LEFT_BASE)):
-                self.robots[arm] = RobotView(self.client, arm, base[:3, 3], self.meshes)
+                self.robots[arm] = RobotView(self.client, arm, base[:3, 3], self.meshes, self.root)
             self.hand = sc.add_transform_controls(
-                "/perturb/right_hand",
+                f"{self.root}/perturb/right_hand",
                 scale=0.12,
                 disable_rotations=True,
                 depth_test=False,
@@ -308,7 +324,9 @@ class SceneView:
 
             self._nodes.append(self.hand)
         else:
-            self.robots["main"] = RobotView(self.client, "main", np.zeros(3), self.meshes)
+            self.robots["main"] = RobotView(
+                self.client, "main", np.zeros(3), self.meshes, self.root
+            )
 
     # ------------------------------------------------------------------ updates
     def _world_std(self, session: Session, name: str, std: FloatArray) -> FloatArray:
@@ -326,11 +344,11 @@ class SceneView:
                 P = task.world(name, session.shown_mean(name))  # (the hand's perturbation too)
                 col = LEFT_COLOR if name == "left" else ADAPTED_COLOR
                 self.adapted[name] = sc.add_line_segments(
-                    f"/traj/{name}/adapted", segments(P), col, thickness=0.006
+                    f"{self.root}/traj/{name}/adapted", segments(P), col, thickness=0.006
                 )
                 verts, faces = band_strip(P, self._world_std(session, name, p.std))
                 self.bands[name] = sc.add_mesh_simple(
-                    f"/traj/{name}/band",
+                    f"{self.root}/traj/{name}/band",
                     verts,
                     faces,
                     color=BAND_COLOR,
@@ -346,7 +364,7 @@ class SceneView:
                     self.gizmos[vid].position = pos
                     continue
                 g = sc.add_transform_controls(
-                    f"/via/{vid}",
+                    f"{self.root}/via/{vid}",
                     scale=0.07,
                     disable_rotations=True,
                     active_axes=task.gizmo_axes,

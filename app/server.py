@@ -244,6 +244,8 @@ class TabApp:
         self._param_msg: str | None = None
         self._param_note: Any = None
         self._param_fields: list[tuple[Any, str, float, str, tuple[float, float]]] = []
+        #: Scenes drawn so far by the replay an HTML export records (None: not exporting).
+        self._recorded_builds: int | None = None
         #: The y range of each chart, by (track, output): see _plot_y_range.
         self._plot_ranges: dict[tuple[str, int], tuple[float, float]] = {}
         self.ready = threading.Event()
@@ -849,6 +851,10 @@ class TabApp:
             self.session = session
             if close_old and old is not None and old is not session:
                 self._close_models(old, keep=session)
+            k = self._recorded_builds
+            if k is not None:  # (an export: each scene after the first under a new root)
+                self.scene.root = f"/scene{k}" if k else ""
+                self._recorded_builds = k + 1
             self.scene.build(session, progress=lambda m: self._note(note, m))
             self._rebuild_task_gui()
             self._after_model(full=True)
@@ -1539,6 +1545,7 @@ class TabApp:
         # same recorded time vanished in the page's player once it looped or was scrubbed
         # (the player hides nodes to restart and then applies that pair together).
         self.scene.clear()
+        self._recorded_builds = 0
         rec = conn.get_message_serializer(
             filter=lambda m: getattr(m, "include_in_scene_serialization", False)
         )
@@ -1560,7 +1567,12 @@ class TabApp:
                 rec.insert_sleep(2.0 / PLAY_FPS)
         finally:
             self.replaying_instant = False
+            self._recorded_builds = None
             html = rec.as_html() if hasattr(rec, "as_html") else None
+            if self.scene.root and self.session is not None:  # the live scene: plain names again
+                self.scene.root = ""
+                self.scene.build(self.session)
+                self._after_model(full=True)
         if html is None:
             raise ValueError("this viser version cannot export HTML")
         self.client.send_file_download(f"ikmp-{s.task.name}-replay.html", html.encode())

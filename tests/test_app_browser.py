@@ -185,7 +185,14 @@ def test_hyperparameters_typed_in_the_page_are_applied_as_typed(page: Any) -> No
 
 
 def test_exported_replay_plays_without_a_server(chromium: Any, connect: Any, tmp_path: Any) -> None:
+    """A session that changes task (its replay draws two scenes) exported as HTML: the page
+    plays without a server, on the task's view, and keeps playing after it loops."""
     c, app = connect()
+    c.set_gui("Task", "obstacle")
+    t_end = time.monotonic() + 90
+    while app.session.task.name != "obstacle" and time.monotonic() < t_end:
+        time.sleep(0.1)
+    assert app.wait_idle(90) and app.session.task.name == "obstacle"
     i0 = c.count()
     c.click("Export replay as HTML")
     t_end = time.monotonic() + 120
@@ -206,6 +213,7 @@ def test_exported_replay_plays_without_a_server(chromium: Any, connect: Any, tmp
         time.sleep(0.2)
     assert body, "no HTML export arrived"
     assert app.errors == []
+    assert app.wait_idle(60) and app.scene.root == ""  # the live tab's names are plain again
     f = tmp_path / "replay.html"
     f.write_bytes(body)
     c.close()  # the page below talks to no server
@@ -213,10 +221,9 @@ def test_exported_replay_plays_without_a_server(chromium: Any, connect: Any, tmp
     try:
         pg.goto(f.as_uri())
         pg.wait_for_function(
-            """() => window.__viserMutable &&
-                 Object.keys(window.__viserMutable.nodeRefFromName).includes('/traj/main/adapted')
-                 && Object.keys(window.__viserMutable.nodeRefFromName)
-                      .some(n => n.startsWith('/robots/main/'))""",
+            """() => { const r = window.__viserMutable && window.__viserMutable.nodeRefFromName;
+                 return r && Object.keys(r).some(n => n.endsWith('/traj/main/adapted') && r[n])
+                   && Object.keys(r).some(n => n.includes('/robots/main/') && r[n]); }""",
             timeout=120_000,
         )
         # The robot's hand and the cursor play on past the end of the recording (it loops):
@@ -235,9 +242,9 @@ def test_exported_replay_plays_without_a_server(chromium: Any, connect: Any, tmp
 
 
 HAND_AND_CURSOR = """() => {
-  const m = window.__viserMutable;
-  const n = Object.keys(m.nodeRefFromName).find(k => k.endsWith('panda_hand_tcp'));
-  const o = n && m.nodeRefFromName[n], c = m.nodeRefFromName['/traj/cursor'];
+  const r = window.__viserMutable.nodeRefFromName;
+  const live = s => Object.keys(r).find(k => k.endsWith(s) && r[k]);  // (the last scene's)
+  const o = r[live('panda_hand_tcp')], c = r[live('/traj/cursor')];
   if (!o || !c) return null;
   o.updateWorldMatrix(true, false);
   const e = o.matrixWorld.elements;
