@@ -467,7 +467,7 @@ class InstantKMP(KMPBase):
     # ------------------------------------------------------------------ guard
     def residuals(self) -> tuple[float, float]:
         """Relative residuals ``||M W v - v|| / ||v||`` of the mean and covariance inverses."""
-        rng = np.random.default_rng(self._ops)
+        rng = self._rng()
         rho_m = self._probe(self._Wm, self.lambda_mean, rng)
         if self._Wc is self._Wm:
             return rho_m, rho_m
@@ -510,7 +510,7 @@ class InstantKMP(KMPBase):
             except NotPositiveDefinite as exc:
                 raise ill_conditioned(exc) from None
         rho0 = list(self._rho0)
-        rho0[w] = self._probe(W, lam, np.random.default_rng(self._ops))
+        rho0[w] = self._probe(W, lam, self._rng())
         if w:  # the kept query products were for the old inverse: they lapse
             self._Wc = W
         else:
@@ -545,9 +545,19 @@ class InstantKMP(KMPBase):
     @one_thread()
     def predict(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
         mean, cov = super().predict(s)
-        if self._check(self._cov_residual, 1, "the covariance solve"):
+        residual = self._cov_residual
+        if self._cov_unresolved:
+            # Refinement left an error bound past the tolerance: a loose bound (stiff points),
+            # or a covariance inverse that no longer preconditions (drifted by updates that only
+            # the mean solve's residual watches). A probe of it tells the two apart.
+            residual = max(residual, self._probe(self._Wc, self.lambda_cov, self._rng()))
+        if self._check(residual, 1, "the covariance solve"):
             mean, cov = super().predict(s)
         return mean, cov
+
+    def _rng(self) -> np.random.Generator:
+        """The probes' generator (seeded by the operation count: results are reproducible)."""
+        return np.random.default_rng(self._ops)
 
     def _tick(self) -> None:
         """Count an operation; every ``check_every`` run the drift guard.

@@ -356,6 +356,9 @@ class KMPBase(OnReference):
         self._coef: FloatArray
         self._residual = 0.0
         self._cov_residual = 0.0
+        #: Whether the last prediction left a query's covariance error bound past
+        #: :data:`COV_ERROR_TOL` after its refinement steps.
+        self._cov_unresolved = False
         #: ``(r, |M| |x|)`` of the last solve that :meth:`_refine` returned unrefined, else None.
         self._stopped: tuple[FloatArray, FloatArray] | None = None
         #: The covariance products of the last query sets (see :class:`QueryProducts`), most
@@ -822,6 +825,7 @@ class KMPBase(OnReference):
         Q = kq.shape[0]
         cov = np.empty((Q, D, D))
         self._cov_residual = 0.0
+        self._cov_unresolved = False  # (set by _quadratic_form)
         chunk = max(1, int(2**21 // (D * n * D)))
         with np.errstate(over="ignore", invalid="ignore"):
             mean = kq @ self._coef.reshape(n, D)
@@ -912,11 +916,16 @@ class KMPBase(OnReference):
                 if self._stiff_correction(ill, terms.max(axis=1), T, R):
                     continue  # (the bound of those queries again)
             if steps == 2:
+                self._cov_unresolved = True  # (iKMP then probes its covariance inverse)
                 break
             steps += 1
             rows = (ill[:, None] * D + np.arange(D)).reshape(-1)
             T[rows] += W.rdot(R[rows])
             R[rows] = self._cov_rhs_residual(kq[ill], T[rows])
+            # A step that grew the residual: W no longer preconditions (drifted), and the
+            # drift guard of iKMP refits it on this residual (once 11.5 against 0.004 before
+            # the step, and a variance of 2.1 above its prior of 1 was returned).
+            self._cov_residual = max(self._cov_residual, _relative(R, kq))
         # One more refinement step without reading W: for any T with R = k*^T - M T,
         # k* M^-1 k*^T = k* T + T^T R + R^T M^-1 R (for T = W k*^T, k* T + T^T R = k* (T + W R)).
         T4 = T.reshape(Q, D, n, D)

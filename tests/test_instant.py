@@ -562,3 +562,33 @@ def test_appends_past_the_buffer_room_grow_it_and_stay_exact() -> None:
         check("after a removal")
     assert m.n_points == 16
     assert m.n_refits == 1  # the build only: a wrongly copied inverse makes the guard refit
+
+
+def test_a_drifted_covariance_inverse_is_refit_before_it_answers() -> None:
+    """Stiff points appended one by one with lambda_cov != lambda_mean: the covariance inverse
+    drifts while only the mean solve's residual is watched on updates. A prediction whose
+    refinement cannot bring a query's error bound under the tolerance probes that inverse and
+    refits it: every step's covariance equals the direct solve (a variance of 2.1, above the
+    prior alpha = 1, was returned once, and 40 such runs had errors up to 1e12 times KMP's)."""
+    t = np.linspace(0.0, 5.0, 25)
+    D = 3
+    mu = np.stack([np.sin(t), np.cos(t), np.sin(2 * t)], axis=1)
+    ref = ikmp.ReferenceTrajectory(t, mu, np.tile(1e-3 * np.eye(D), (25, 1, 1)))
+    p = Params(kh=0.2, lambda_mean=1.0, lambda_cov=0.3)
+    worst_ratio = 0.0
+    for seed in range(2, 42):
+        fast = ikmp.InstantKMP(ref, **p.kwargs())
+        rng = np.random.default_rng(seed)
+        for _ in range(10):
+            x = round(float(rng.uniform(-0.5, 5.5)), 3)
+            y = np.round(rng.normal(0.0, 2.0, D), 2)
+            try:
+                fast.add_via_point(x, y, 1e-12)
+            except ValueError:  # numerically singular: refused, as the batch model does
+                continue
+            a = fast.active_set()
+            cov = direct_predict(a.s, a.mu, a.sigma, t, p)[1]
+            floor = order_floor(a.s, a.mu, a.sigma, t, p, np.random.default_rng(0), n_pairs=1)[1]
+            err = float(np.abs(fast.predict(t)[1] - cov).max())
+            worst_ratio = max(worst_ratio, err / max(floor, 1e-13))
+    assert worst_ratio <= 100.0, worst_ratio
