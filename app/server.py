@@ -88,7 +88,7 @@ PARAMS_COMPLAIN_S = 1.5
 REBUILDS = frozenset({"task", "letter", "method", "upload", "load", "replay", "html"})
 #: Commands after which the pickers (and, after a load or replay, the hyperparameter fields)
 #: show the session's values again: a pick refused or overtaken by another leaves none shown.
-PICKS = frozenset({"task", "letter", "method", "upload", "open", "load", "replay"})
+PICKS = frozenset({"task", "letter", "method", "upload", "open", "load", "replay", "html"})
 #: A pick still waiting in the queue is replaced by a newer pick of the same group.
 COALESCE = {"task": "task", "letter": "task", "method": "method"}
 #: Largest demonstration upload read (bytes): the writing task subsamples long demonstrations
@@ -414,7 +414,7 @@ class TabApp:
                 if kind == "cmd":
                     self._guarded(payload[0], payload[1])
                     if payload[0] in PICKS:
-                        self._show_session_values(fields=payload[0] in ("load", "replay"))
+                        self._show_session_values(fields=payload[0] in ("load", "replay", "html"))
                 elif kind == "params":
                     self._guarded("params", self._apply_params_from_gui)
                 else:
@@ -1526,6 +1526,8 @@ class TabApp:
             return
         if stopped:
             if s is not None and self.session is s:
+                self._after_model(full=True)  # (the replayed part: its points, plots, robot)
+                self._refresh_selected()
                 self.info(f"{stopped}: the tab keeps the session up to that action")
                 return
         if s is not None:

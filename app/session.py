@@ -261,7 +261,11 @@ def _finite(v: Any, what: str) -> float:
 def _floats(v: Any, what: str, n: int | None = None) -> FloatArray:
     if _is_number(v):
         v = [v]
-    if not isinstance(v, (list, tuple)) or not all(_is_number(x) for x in v):
+    if not isinstance(v, (list, tuple)):
+        raise ValueError(f"{what} must be a list of numbers, got {brief(v)}")
+    if n is not None and len(v) != n:  # (before converting: a file may hold millions)
+        raise ValueError(f"{what} must have {n} values, got {len(v)}")
+    if not all(_is_number(x) for x in v):
         raise ValueError(f"{what} must be a list of numbers, got {brief(v)}")
     vals = []
     for x in v:
@@ -909,6 +913,11 @@ _KIND_TEXT = {
 }
 
 
+#: Most numbers in one field of a recorded action (inputs and outputs are at most 7-D, the
+#: hyperparameters one per track).
+MAX_FIELD_NUMBERS = 64
+
+
 def _check_field(v: Any, kind: str, what: str) -> None:
     ok = True
     if kind == "str":
@@ -920,6 +929,11 @@ def _check_field(v: Any, kind: str, what: str) -> None:
     elif kind == "number":
         _finite(v, what)
     elif kind == "numbers":  # as live actions are checked
+        if isinstance(v, list) and len(v) > MAX_FIELD_NUMBERS:  # (a 28 MB list took 0.9 GB)
+            raise ValueError(
+                f"{what} holds {len(v)} numbers; an action's field holds at most "
+                f"{MAX_FIELD_NUMBERS}"
+            )
         _floats(v if isinstance(v, list) else [v], what)
     if not ok:
         raise ValueError(f"{what} must be {_KIND_TEXT[kind]}, got {brief(v)}")

@@ -994,3 +994,21 @@ def test_a_track_adapts_alike_wherever_its_outputs_sit(writing: Session, method:
     assert_allclose(mb - c, ma, atol=1e-9)
     assert_allclose(sb, sa, atol=1e-12)
     assert_allclose(b.predict_mean(ref.s[[120]])[0], y + 0.05 + c, atol=1e-3)
+
+
+def test_a_huge_field_in_a_session_file_is_refused_before_it_is_converted(
+    writing: Session,
+) -> None:
+    """A move with millions of outputs: refused at once by its length (a 28 MB list of zeros
+    took 0.9 GB to refuse); a wrong length of a few is named as before."""
+    from app.session import MAX_FIELD_NUMBERS, parse_session
+
+    doc = _doc(writing)
+    vid = next(iter(writing.via))
+    doc["actions"].append({"t": 99.0, "type": "move", "vid": vid, "y": [0.0] * 1_000_000})
+    with pytest.raises(ValueError, match=f"holds 1000000 numbers; .* at most {MAX_FIELD_NUMBERS}"):
+        parse_session(json.dumps(doc).encode())
+    doc["actions"][-1]["y"] = [0.0, 0.0, 0.0]
+    s = Session("writing")
+    with pytest.raises(ValueError, match="must have 2 values, got 3"):
+        s.apply({k: v for k, v in doc["actions"][-1].items() if k != "t"})

@@ -424,7 +424,14 @@ def test_transport_basket_and_hand_perturbation(connect: Any) -> None:
 
 
 def test_export_replay_as_standalone_html(connect: Any) -> None:
+    """The export replays the session in the tab: afterwards the pickers and fields show the
+    session's method and kh (once those of its last task action, and the next edit of another
+    field silently brought the shown kh back)."""
     c, app = connect()
+    c.set_gui("Method", "KMP")
+    assert wait_until(lambda: app.session.method == "KMP", 30) and app.wait_idle(30)
+    c.set_gui("kh", "35")
+    assert wait_until(lambda: app.session.params.kh == (35.0,), 30) and app.wait_idle(30)
     i0 = c.count()
     c.click("Export replay as HTML")
 
@@ -452,7 +459,9 @@ def test_export_replay_as_standalone_html(connect: Any) -> None:
         if m.get("type") == "FileTransferPart" and m["transfer_uuid"] == start["transfer_uuid"]
     )
     assert body.lstrip().lower().startswith(b"<!doctype html") and len(body) > 100_000
-    assert app.errors == []
+    assert app.wait_idle(30) and app.errors == []
+    assert app.session.method == "KMP" and app.g_method.value == "KMP"
+    assert app.session.params.kh == (35.0,) and app.g_kh[0].value == "35"
 
 
 def test_cli_replay_opens_every_tab_on_the_replay(tmp_path: Path) -> None:
@@ -849,6 +858,31 @@ def test_a_replay_file_that_cannot_be_applied_leaves_working_tabs(
             c.close()
         srv.stop()
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text
+
+
+def test_a_stopped_startup_replay_lists_its_via_points(tmp_path: Path) -> None:
+    """``--replay`` stopped early in a tab with no session before: the tab keeps the replayed
+    part, and the Selected list holds its via-points (it stayed "none" once)."""
+    from app.server import DemoServer
+    from app.wsclient import BrowserClient
+
+    f = ROOT / "static" / "example-writing.json"
+    srv = DemoServer(port=0, replay_file=f, sessions_dir=tmp_path / "s", meshes="collision")
+    c = BrowserClient(srv.port)
+    try:
+        assert wait_until(lambda: bool(srv.apps), 30)
+        app = next(iter(srv.apps.values()))
+        assert wait_until(lambda: app._long == "replaying" and app.session is not None, 60)
+        assert wait_until(lambda: len(app.session.via) >= 2, 60)  # (its opening points)
+        c.click("Stop replay")
+        assert wait_until(lambda: app._long is None, 60) and app.wait_idle(60)
+        assert "keeps the session up to that action" in app.status.content, app.status.content
+        vids = sorted(app.session.via)
+        assert vids and [int(o.split(":")[0]) for o in app.g_select.options] == vids
+        assert sorted(app.scene.gizmos) == vids
+    finally:
+        c.close()
+        srv.stop()
 
 
 def test_saving_never_overwrites_without_being_asked(connect: Any, demo_server: Any) -> None:
