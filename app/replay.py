@@ -36,9 +36,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="exit non-zero when the final trajectories differ from the recorded ones",
     )
-    # Same machine: replays are bit-exact. Another machine's BLAS may round differently, and the
-    # ill-conditioned solves (sigma_bar = 1e-9 I) amplify that; 1 um (trajectories are in metres)
-    # absorbs it and still catches any real difference.
+    # A replay in the tab repeats the live computations (bit-exact on the same machine); this one
+    # asks for no plots or robot poses in between, which the kept products of the solves follow,
+    # so it may differ by rounding (7e-11 was seen). Another machine's BLAS rounds differently
+    # too, and the ill-conditioned solves (sigma_bar = 1e-9 I) amplify that; 1 um (trajectories
+    # are in metres) absorbs it and still catches any real difference.
     p.add_argument(
         "--atol", type=_tolerance, default=1e-6, help="tolerance of --check (default 1e-6)"
     )
