@@ -1118,8 +1118,12 @@ class DualArmPoseKMP:
 
         def change() -> None:
             self.right.move_via_point(pair.right_id, new_right)
-            ids.append(self.left.add_via_point(new_right, new_left, old_left.sigma))
+            # Removed first: eq. (5) places the new point against the set without the old one
+            # (added first, a drag of under zeta stacked on the old point's slot, kept the
+            # reference point it replaced replaced, and the pair of stiff points a zeta apart
+            # made every small drag a refit).
             self.left.remove_via_point(pair.left_id)
+            ids.append(self.left.add_via_point(new_right, new_left, old_left.sigma))
 
         self._both_or_neither(change)
         pair.left_id, pair.right_pose = ids[0], new_right

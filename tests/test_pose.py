@@ -1045,3 +1045,28 @@ def test_dual_arm_batch_equals_one_at_a_time(demos: tuple[Any, Any], model: str)
     with pytest.raises(ValueError, match="unknown via-point id"):
         batch.remove_via_points([want[1], want[0]])
     assert list(batch.via_points) == [want[1]]
+
+
+def test_a_right_pose_dragged_in_small_steps_ends_as_a_fresh_fit() -> None:
+    """Two hundred 0.05 mm drags of a point's right pose (the left arm's input): the left arm
+    ends as a fit with the final point. Its old point goes before the new one is placed
+    (eq. 5); added first, each drag of under zeta stacked on the old slot, the reference point
+    it replaced stayed replaced (0.87 mm off), and every small drag was a refit."""
+    demos = transport(n_demos=5, n_samples=200, random_state=0)
+    dm = P.DualArmPoseKMP.from_transport(demos, model="instant")
+    S, Pl, _ = dm.left.reference_poses()
+    r, left = S[40].copy(), Pl[40].copy()
+    left[2] += 0.02
+    vid = dm.add_via_point(8.0, r, left)
+    refits = dm.left.model.n_refits
+    for _ in range(200):
+        r[0] += 5e-5
+        dm.move_via_point(vid, r)
+    fresh = P.DualArmPoseKMP.from_transport(demos, model="instant")
+    fresh.add_via_point(8.0, r, left)
+    assert dm.left.model.n_points == fresh.left.model.n_points
+    t = np.linspace(0.0, 20.0, 41)
+    a, b = dm.predict(t).left, fresh.predict(t).left
+    assert_allclose(a[:, :3], b[:, :3], atol=1e-9)
+    assert float(np.degrees(P.quat_angle(a[:, 3:], b[:, 3:])).max()) < 1e-7
+    assert dm.left.model.n_refits - refits <= 2  # (the drift guard's, not one a drag)
