@@ -38,9 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     # A replay in the tab repeats the live computations (bit-exact on the same machine); this one
     # asks for no plots or robot poses in between, which the kept products of the solves follow,
-    # so it may differ by rounding (7e-11 was seen). Another machine's BLAS rounds differently
-    # too, and the ill-conditioned solves (sigma_bar = 1e-9 I) amplify that; 1 um (trajectories
-    # are in metres) absorbs it and still catches any real difference.
+    # so it may differ by rounding. Another machine's BLAS rounds differently too, and the
+    # ill-conditioned solves (sigma_bar = 1e-9 I) amplify that; 1 um (trajectories are in
+    # metres) absorbs it and still catches any real difference.
     p.add_argument(
         "--atol", type=_tolerance, default=1e-6, help="tolerance of --check (default 1e-6)"
     )

@@ -18,6 +18,7 @@ floats or integers that fit a float, strings are strings, lists are lists) and r
 from __future__ import annotations
 
 import contextlib
+import copy
 import datetime as _dt
 import importlib.util
 import json
@@ -90,8 +91,8 @@ class TrackModel:
         ref = track.ref
         #: Vector outputs are learned about the reference's average output, not the origin:
         #: eq. (1)'s regularisation pulls the adapted mean towards 0 by an amount that grows
-        #: with the outputs' distance from it (demos uploaded around x = 100 came out 35 mm off
-        #: their own reference on the board). Pose tracks keep their chart's outputs.
+        #: with the outputs' distance from it (demos uploaded far from the origin came out off
+        #: their own reference). Pose tracks keep their chart's outputs.
         self.offset: FloatArray | float = 0.0
         if not track.is_pose:
             self.offset = np.asarray(ref.mu.mean(axis=0), dtype=np.float64)
@@ -128,8 +129,7 @@ class TrackModel:
         """The same method with new hyperparameters, carrying the desired points under the same
         ids (``clone``: the point set slot for slot, one refit, where adding the points again
         could place them otherwise by eq. 5); ProMP takes none of them."""
-        new = TrackModel.__new__(TrackModel)
-        new.track, new.method, new.offset = self.track, self.method, self.offset
+        new = copy.copy(self)  # (the track, method and offset are shared)
         kw: dict[str, Any] = {} if self.method == "ProMP" else {"kh": kh, "lambda_mean": lam}
         if self.method.startswith("MiKMP"):
             kw["n_models"] = min(n_models, self.track.ref.n_points)
@@ -929,7 +929,7 @@ def _check_field(v: Any, kind: str, what: str) -> None:
     elif kind == "number":
         _finite(v, what)
     elif kind == "numbers":  # as live actions are checked
-        if isinstance(v, list) and len(v) > MAX_FIELD_NUMBERS:  # (a 28 MB list took 0.9 GB)
+        if isinstance(v, list) and len(v) > MAX_FIELD_NUMBERS:  # (before converting it)
             raise ValueError(
                 f"{what} holds {len(v)} numbers; an action's field holds at most "
                 f"{MAX_FIELD_NUMBERS}"

@@ -923,8 +923,7 @@ class KMPBase(OnReference):
             T[rows] += W.rdot(R[rows])
             R[rows] = self._cov_rhs_residual(kq[ill], T[rows])
             # A step that grew the residual: W no longer preconditions (drifted), and the
-            # drift guard of iKMP refits it on this residual (once 11.5 against 0.004 before
-            # the step, and a variance of 2.1 above its prior of 1 was returned).
+            # drift guard of iKMP refits it on this residual.
             self._cov_residual = max(self._cov_residual, _relative(R, kq))
         # One more refinement step without reading W: for any T with R = k*^T - M T,
         # k* M^-1 k*^T = k* T + T^T R + R^T M^-1 R (for T = W k*^T, k* T + T^T R = k* (T + W R)).

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import inspect
-import math
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Literal, TypeVar
@@ -72,10 +71,13 @@ def gaussian_product(
     if C.shape != (M, Q, D, D):
         raise ValueError(f"cov must have shape (M, Q, D, D) = {(M, Q, D, D)}, got {C.shape}")
     C = as_spd(C.reshape(M * Q, D, D), "cov", D, stacked=True).reshape(M, Q, D, D)
-    f = float(floor) if np.ndim(floor) == 0 and not isinstance(floor, (bool, str)) else np.nan
-    if not (math.isfinite(f) and f >= 0.0):
+    try:
+        f = as_finite(floor, "floor")
+    except ValueError:
+        f = np.array(np.nan)
+    if f.ndim or not f >= 0.0:
         raise ValueError(f"floor must be a finite number >= 0, got {floor!r}")
-    A, cov_star = product_weights(C, f)
+    A, cov_star = product_weights(C, float(f))
     return fuse_means(A, mu), cov_star
 
 
@@ -231,16 +233,16 @@ class MixtureKMP(OnReference):
         :meth:`ikmp.KMP.clone`); otherwise eq. (5) is applied afresh, the points in id order.
         """
         kw = {**self.get_params(), **params}
-        new = MixtureKMP.__new__(MixtureKMP)
         same = kw["n_models"] == self.n_models and kw["division"] == self.division
         if self.division == "random":
             same = same and kw["random_state"] == self.random_state
         if same and replace_threshold(kw["zeta"], self.ref.s) == self._params["zeta"]:
+            new = MixtureKMP.__new__(MixtureKMP)
             new.__dict__["_start_sets"] = [m._set for m in self.models]  # (copied by build_model)
             new.__init__(self.ref, **kw)  # type: ignore[misc]
             new._via = dict(self._via)  # (points are not mutated: see _snapshot)
         else:
-            new.__init__(self.ref, **kw)  # type: ignore[misc]
+            new = MixtureKMP(self.ref, **kw)
             for vid, v in self._via.items():
                 new._add(vid, v)
         new._next_id = self._next_id

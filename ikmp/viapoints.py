@@ -137,8 +137,7 @@ class Plan:
 
 #: The default ``zeta`` is half the smallest spacing less this fraction of it, so that a point
 #: halfway between the two closest inputs is appended (eq. 5 replaces only when strictly closer)
-#: whatever the rounding of its input: on an evenly spaced grid every midpoint is such a tie,
-#: and rounding replaced about one in eight (``linspace`` grids) before the margin.
+#: whatever the rounding of its input: on an evenly spaced grid every midpoint is such a tie.
 ZETA_MARGIN = 1e-9
 
 

@@ -397,6 +397,8 @@ def test_public_gaussian_product_equals_the_solves() -> None:
         (lambda m, c, f: (m, c + np.triu(np.ones(3), 1), f), "cov is not symmetric"),
         (lambda m, c, f: (m, c, -1.0), "floor must be a finite number >= 0"),
         (lambda m, c, f: (m, c, np.nan), "floor must be"),
+        (lambda m, c, f: (m, c, None), "floor"),
+        (lambda m, c, f: (m, c, "a"), "floor must be a finite number"),
     ],
 )
 def test_public_gaussian_product_rejects_bad_input(change: object, match: str) -> None:
