@@ -823,9 +823,9 @@ class TabApp:
         if s.task.name == "obstacle" and "hits" in st:
             n = int(st["hits"])
             parts.append(
-                "**clear**: the adapted path misses every obstacle"
+                "**clear**: the end-effector path misses every obstacle"
                 if n == 0
-                else f"**collision**: the adapted path meets an obstacle at {n} points"
+                else f"**collision**: the end-effector path meets an obstacle at {n} points"
             )
         self.readout.content = "  \n".join(parts)
 
