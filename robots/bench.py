@@ -45,6 +45,8 @@ def _verdict(ok: bool) -> str:
 
 def run(repeats: int = 30) -> bool:
     """Measure and print the figures; True when every figure is met."""
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"repeats must be an integer >= 1, got {repeats!r}")
     arm = Panda()
     path = paths.figure_eight(200)
     dragged = paths.bump(path, 100, shift=(0.0, 0.0, 0.03), width=8.0)
@@ -120,8 +122,10 @@ def _datasets_demos(rig: DualArm) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit status 0 when every figure is met."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=30, help="timed runs per figure")
+    parser.add_argument("--repeats", type=int, default=30, help="timed runs per figure (>= 1)")
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
     return 0 if run(args.repeats) else 1
 
 

@@ -13,20 +13,26 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dposv as _dposv
 
+from robots._checks import count as _count
+from robots._checks import positive as _positive
+from robots._checks import real_array as _real
+from robots._checks import unit_quaternions as _unit_quat
 from robots._rotations import DOWN_WXYZ, matrix_to_quat, quat_angle, quat_to_matrix
 
 TCP_FRAME = "panda_hand_tcp"
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
-MIN_QUAT_NORM = 0.1
-"""Quaternions are normalised; a norm below this is rejected (orientation undefined)."""
 FLIP_GUARD = 0.1
+"""rad: a pose re-solved from the cache that lands further than this from its neighbour (in any
+joint) is also solved from the neighbour, and the closer solution kept."""
 #: Targets farther than this from the arm's base (m; the Panda reaches 0.855 m) are solved
 #: towards the point at this distance in their direction: the nearest solution, found without
 #: the solver's products overflowing for absurd targets (their ``ok`` is False either way).
 FAR_TARGET = 2.0
-"""rad: a pose re-solved from the cache that lands further than this from its neighbour (in any
-joint) is also solved from the neighbour, and the closer solution kept."""
+#: World coordinates (m) from which a target is moved into the base frame in scaled form.
+HUGE_COORDINATE = 1e150
+#: Most restart seeds an arm takes (each is tried in turn on a first pose not reached).
+MAX_RESTARTS = 1000
 
 
 @functools.lru_cache(maxsize=1)
@@ -92,48 +98,18 @@ def _spd_solve(A: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.flo
 
 
 def _distances(d: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Row norms of ``d`` (T, 3) without overflow for huge (finite) entries."""
+    """Row norms of ``d`` (T, 3) without overflow for huge (finite) entries; inf for a row with
+    an infinite entry or a norm past the largest double."""
     scale = np.max(np.abs(d), axis=1)
-    safe = np.where(scale > 0.0, scale, 1.0)
-    return scale * np.linalg.norm(d / safe[:, None], axis=1)
+    safe = np.where((scale > 0.0) & np.isfinite(scale), scale, 1.0)
+    with np.errstate(over="ignore"):
+        out = scale * np.linalg.norm(d / safe[:, None], axis=1)
+    return np.where(np.isinf(scale), np.inf, out)
 
 
 def _err(M: pin.SE3, Mdes: pin.SE3) -> float:
     """A scalar pose error, |log6(M^-1 Mdes)| (m and rad mixed)."""
     return float(np.linalg.norm(pin.log6(M.actInv(Mdes)).vector))
-
-
-def _real(x: ArrayLike, name: str) -> NDArray[np.float64]:
-    """``x`` as a float array: real numbers only (no booleans, complex numbers, strings or
-    mappings), so a wrong type is a ValueError naming ``name`` (not a TypeError or a silent
-    cast)."""
-    if isinstance(x, (dict, str, bytes)):
-        raise ValueError(f"{name} must be an array of real numbers, got {type(x).__name__}")
-    try:
-        a = np.asarray(x)
-    except (TypeError, ValueError):  # ragged nesting
-        raise ValueError(f"{name} must be a rectangular array of real numbers") from None
-    if a.dtype.kind not in "iuf":
-        raise ValueError(f"{name} must hold real numbers, got dtype {a.dtype}")
-    return np.array(a, dtype=float)
-
-
-def _positive(x: object, name: str) -> float:
-    """A finite real number > 0."""
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {x!r}")
-    if not (math.isfinite(float(x)) and float(x) > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0, got {x!r}")
-    return float(x)
-
-
-def _count(x: object, name: str, low: int) -> int:
-    """An integer >= ``low`` (no booleans or floats)."""
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer, got {x!r}")
-    if x < low:
-        raise ValueError(f"{name} must be >= {low}, got {x}")
-    return int(x)
 
 
 def _as_transform(base: ArrayLike | None, name: str = "base") -> NDArray[np.float64]:
@@ -152,23 +128,6 @@ def _as_transform(base: ArrayLike | None, name: str = "base") -> NDArray[np.floa
     return T
 
 
-def _unit_quat(quat: ArrayLike, name: str) -> NDArray[np.float64]:
-    qa = _real(quat, name)
-    if qa.shape[-1:] != (4,):
-        raise ValueError(f"{name} must have 4 components (w, x, y, z), got shape {qa.shape}")
-    if not np.all(np.isfinite(qa)):
-        raise ValueError(f"{name} contains NaN or inf")
-    # The norm of the rescaled quaternion (components past 1e154 would overflow its square).
-    scale = np.max(np.abs(qa), axis=-1, keepdims=True)
-    safe = np.where(scale > 0.0, scale, 1.0)
-    n = scale * np.linalg.norm(qa / safe, axis=-1, keepdims=True)
-    if np.any(n < MIN_QUAT_NORM):
-        raise ValueError(
-            f"{name} has a quaternion of norm < {MIN_QUAT_NORM} (orientation undefined)"
-        )
-    return qa / n
-
-
 class Panda:
     """Franka Panda arm, 7 dof, fingers locked, TCP frame ``panda_hand_tcp``.
 
@@ -182,8 +141,11 @@ class Panda:
     max_iter : solver iterations allowed per pose.
     restarts : when the first pose of a path is not reached from its start (nor, warm-started,
         from the start configuration), it is retried from this many fixed random configurations
-        (the first one reached wins). Later poses are only ever started from their neighbours
-        (or the cache), so that joint paths stay continuous.
+        (the first one reached wins). Later poses are started from their neighbours (or the
+        cache), so that joint paths stay continuous. A pose reached neither from there nor from
+        the start configuration is out of reach, and the poses after it are solved from the
+        start configuration first until one is reached (the nearest solutions of an unreachable
+        stretch can leave the arm where the path does not lead back).
 
     Notes
     -----
@@ -224,7 +186,7 @@ class Panda:
         self.tol_position = _positive(tol_position, "tol_position")
         self.tol_rotation = _positive(tol_rotation, "tol_rotation")
         self.max_iter = _count(max_iter, "max_iter", 1)
-        restarts = _count(restarts, "restarts", 0)
+        restarts = _count(restarts, "restarts", 0, MAX_RESTARTS)
         # Fixed seeds, so that results do not depend on the call history.
         rng = np.random.default_rng(0)
         self._restart_seeds = rng.uniform(self.lower + 0.2, self.upper - 0.2, (int(restarts), 7))
@@ -404,15 +366,15 @@ class Panda:
         lo, hi = self.lower, self.upper
         if len(todo):
             bR = np.einsum("ij,tjk->tik", self._bRo, quat_to_matrix(target[todo, 3:]))
-            bp = target[todo, :3] @ self._bRo.T + self._bpo
-            dist = _distances(bp)
-            bp = bp * np.minimum(1.0, FAR_TARGET / np.maximum(dist, FAR_TARGET))[:, None]
+            bp = self._base_positions(target[todo, :3])
             fR = np.empty((len(todo), 3, 3))
             fp = np.empty((len(todo), 3))
         cq = None if cache is None else cache.q
         last = -2  # index solved just before, in this call
+        lost = False  # since a pose out of reach (see below)
         for k, i in enumerate(todo.tolist()):
             bMdes = pin.SE3(bR[k], bp[k])
+            lost = lost and not (i > 0 and done[i - 1])  # (a pose the cache kept was reached)
             if cq is None:
                 seed = Q[i - 1] if i > 0 else q_start
             elif last == i - 1:
@@ -421,16 +383,38 @@ class Panda:
                 seed = np.minimum(np.maximum(cq[i] + (Q[i - 1] - cq[i - 1]), lo), hi)
             else:
                 seed = cq[i]  # the neighbour kept its solution (or i == 0)
-            q, bMf, n = self._solve(seed, bMdes)
-            if i == 0 and cq is not None and not self._reached(bMf, bMdes):
-                # The previous solution did not lead there: also as from scratch (the result
-                # for a reachable first pose does not depend on the previous call).
-                q1, M1, n1 = self._solve(q_start, bMdes)
-                n += n1
-                if _err(M1, bMdes) < _err(bMf, bMdes):
-                    q, bMf = q1, M1
-            if i == 0 and not self._reached(bMf, bMdes):
-                q, bMf, n = self._restart(q, bMf, n, bMdes)
+            if lost:
+                # After a pose out of reach (below), from the start configuration first: the
+                # nearest solutions of an unreachable stretch can leave the arm where the path
+                # does not lead back (the elbow stretched, a joint pinned at its limit), and no
+                # joint path through such a stretch is continuous anyway. Then, not reached
+                # from there either, the nearest solution from the neighbour.
+                q, bMf, n = self._solve(q_start, bMdes)
+                if not self._reached(bMf, bMdes):
+                    q2, M2, n2 = self._solve(seed, bMdes)
+                    n += n2
+                    if self._reached(M2, bMdes) or _err(M2, bMdes) < _err(bMf, bMdes):
+                        q, bMf = q2, M2
+                lost = not self._reached(bMf, bMdes)
+            else:
+                q, bMf, n = self._solve(seed, bMdes)
+                if i == 0 and cq is not None and not self._reached(bMf, bMdes):
+                    # The previous solution did not lead there: also as from scratch (the
+                    # result for a reachable first pose does not depend on the previous call).
+                    q1, M1, n1 = self._solve(q_start, bMdes)
+                    n += n1
+                    if _err(M1, bMdes) < _err(bMf, bMdes):
+                        q, bMf = q1, M1
+                if i == 0 and not self._reached(bMf, bMdes):
+                    q, bMf, n = self._restart(q, bMf, n, bMdes)
+                    lost = not self._reached(bMf, bMdes)
+                elif i > 0 and not self._reached(bMf, bMdes):
+                    # Not reached from the neighbour, nor from the start configuration: out of
+                    # reach. Reached from the start only, the continuous (unreached) solution
+                    # stays: e.g. a joint limit stops the arm, and says so.
+                    q1, M1, n1 = self._solve(q_start, bMdes)
+                    n += n1
+                    lost = not self._reached(M1, bMdes)
             if cq is not None and i > 0 and abs(q - Q[i - 1]).max() > FLIP_GUARD:
                 # Guard against a configuration flip: also try from the new neighbour.
                 q_alt, M_alt, n_alt = self._solve(Q[i - 1], bMdes)
@@ -446,10 +430,32 @@ class Panda:
             # Reached poses and exact errors in the world frame, vectorised.
             pose[todo, :3] = fp @ self.base[:3, :3].T + self.base[:3, 3]
             pose[todo, 3:] = matrix_to_quat(np.einsum("ij,tjk->tik", self.base[:3, :3], fR))
-            perr[todo] = _distances(pose[todo, :3] - target[todo, :3])
+            with np.errstate(over="ignore"):  # (inf: an error past the largest double)
+                perr[todo] = _distances(pose[todo, :3] - target[todo, :3])
             rerr[todo] = quat_angle(pose[todo, 3:], target[todo, 3:])
         ok = (perr <= self.tol_position) & (rerr <= self.tol_rotation)
         return IKResult(Q, ok, perr, rerr, pose, iters)
+
+    def _base_positions(self, p: NDArray[np.float64]) -> NDArray[np.float64]:
+        """World positions ``p`` (T, 3) in the base frame, those farther than
+        :data:`FAR_TARGET` from the base moved to that distance in their direction.
+
+        A row with huge (finite) entries, which the transform would overflow (a rotated base
+        mixes them; a far base adds its own), is transformed scaled by its largest entry.
+        """
+        with np.errstate(over="ignore", invalid="ignore"):
+            bp = p @ self._bRo.T + self._bpo
+        scale = np.maximum(np.abs(p).max(axis=1), np.abs(self.base[:3, 3]).max())
+        big = ~np.isfinite(bp).all(axis=1) | (scale > HUGE_COORDINATE)
+        # Direction and norm in units of `scale` (entries at most 2), then the true norm capped.
+        unit = np.where(big, scale, 1.0)
+        u = bp.copy()
+        u[big] = (p[big] / unit[big, None]) @ self._bRo.T
+        u[big] -= (self.base[:3, 3] / unit[big, None]) @ self._bRo.T
+        n = _distances(u)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            factor = np.minimum(unit, FAR_TARGET / n)  # (n = 0: the base itself, factor inf)
+            return np.where((n > 0)[:, None], u * factor[:, None], 0.0)
 
     def _reached(self, M: pin.SE3, Mdes: pin.SE3) -> bool:
         dp = M.translation - Mdes.translation

@@ -1,6 +1,6 @@
 """Smooth test paths in the world frame: a figure-eight, a drag bump and a basket transport.
 
-Poses are (T, 7): position (m) + unit quaternion w x y z.
+Poses are (T, 7): position (m) + unit quaternion w x y z. Bad arguments raise ``ValueError``.
 """
 
 from __future__ import annotations
@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from robots._checks import count, finite_array, positive, real, real_array, unit_quaternions
 from robots._rotations import DOWN_WXYZ, axis_angle_quat, quat_multiply, quat_to_matrix
 
 BASKET_HALF_WIDTH = 0.15
@@ -34,10 +35,15 @@ def figure_eight(
     -------
     (n, 7) poses.
     """
-    s = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-    pos = np.asarray(center, dtype=float) + np.stack(
-        [np.zeros(n), half_width * np.sin(s), half_height * np.sin(2.0 * s)], axis=1
+    n = count(n, "n", 1)
+    c = finite_array(center, "center", (3,))
+    half_width, half_height = (
+        positive(half_width, "half_width"),
+        positive(half_height, "half_height"),
     )
+    tilt = real(tilt, "tilt")
+    s = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    pos = c + np.stack([np.zeros(n), half_width * np.sin(s), half_height * np.sin(2.0 * s)], axis=1)
     quat = quat_multiply(axis_angle_quat([1.0, 0.0, 0.0], tilt * np.sin(s)), DOWN_WXYZ)
     return np.hstack([pos, quat])
 
@@ -50,10 +56,17 @@ def bump(
     Positions move by ``shift * exp(-(t - index)^2 / (2 width^2))`` (t the pose index), so the
     via-point moves by ``shift`` (m) and the far parts of the path do not move at all (in float64).
     """
-    out = np.array(poses, dtype=float)
+    out = real_array(poses, "poses")
+    if out.ndim != 2 or out.shape[1] not in (3, 7) or len(out) == 0:
+        raise ValueError(f"poses must have shape (T, 7) or (T, 3) with T >= 1, got {out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError("poses contain NaN or inf")
+    index = count(index, "index", -(2**62), 2**62)  # (any pose index, even off the path)
+    dp = finite_array(shift, "shift", (3,))
+    width = positive(width, "width")
     t = np.arange(len(out), dtype=float)
     g = np.exp(-0.5 * ((t - index) / width) ** 2)
-    out[:, :3] += g[:, None] * np.asarray(shift, dtype=float)
+    out[:, :3] += g[:, None] * dp
     return out
 
 
@@ -76,8 +89,10 @@ def transport(
     -------
     (n, 7) basket centre poses.
     """
+    n = count(n, "n", 1)
+    p0, p1 = finite_array(start, "start", (3,)), finite_array(end, "end", (3,))
+    lift, yaw = real(lift, "lift"), real(yaw, "yaw")
     u = _min_jerk(np.linspace(0.0, 1.0, n))
-    p0, p1 = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
     pos = p0 + u[:, None] * (p1 - p0)
     pos[:, 2] += lift * np.sin(np.pi * u)
     quat = axis_angle_quat([0.0, 0.0, 1.0], yaw * (2.0 * u - 1.0))
@@ -100,12 +115,15 @@ def grasp_poses(
     -------
     right, left : (T, 7) poses.
     """
-    B = np.array(basket, dtype=float)
+    B = real_array(basket, "basket")
     if B.ndim != 2 or B.shape[1] not in (3, 7):
         raise ValueError(f"basket must have shape (T, 7) or (T, 3), got {B.shape}")
+    if not np.all(np.isfinite(B)):
+        raise ValueError("basket contains NaN or inf")
+    half_width = positive(half_width, "half_width")
     if B.shape[1] == 3:
         B = np.hstack([B, np.tile([1.0, 0.0, 0.0, 0.0], (len(B), 1))])
-    quat = B[:, 3:] / np.linalg.norm(B[:, 3:], axis=1, keepdims=True)
+    quat = unit_quaternions(B[:, 3:], "basket quaternion")
     side = quat_to_matrix(quat)[:, :, 1] * half_width  # basket y axis, world frame
     hand = quat_multiply(quat, DOWN_WXYZ)
     right = np.hstack([B[:, :3] - side, hand])

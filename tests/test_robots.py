@@ -16,6 +16,7 @@ pytest.importorskip("example_robot_data")
 
 import robots  # noqa: E402
 from robots import DualArm, Panda, paths  # noqa: E402
+from robots import bench as robots_bench  # noqa: E402
 from robots._rotations import (  # noqa: E402
     DOWN_WXYZ,
     axis_angle_quat,
@@ -533,3 +534,76 @@ def test_a_reachable_first_pose_does_not_depend_on_the_previous_call():
     arm.ik_path([[0.5, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0]])  # the same length: the cache is used
     warm = arm.ik_path(good)
     assert warm.all_ok, (warm.position_error, warm.rotation_error)
+
+
+def test_reachable_poses_after_an_unreachable_stretch_are_reached():
+    """Leaving an unreachable pose, the nearest solution can leave the arm on a branch that does
+    not lead back (the elbow stretched, joint 4 pinned at its limit): every later pose that is
+    reachable on its own was then reported unreachable, 0.24 m off a target reached before."""
+    arm = Panda()
+    res = arm.ik_path([[0.45, 0.0, 0.4], [0.8, 0.0, 0.4], [0.45, 0.0, 0.4]])
+    assert_array_equal(res.ok, [True, False, True])
+    assert_allclose(res.q[2], res.q[0], atol=1e-6)  # the same target: the same solution
+    line = np.stack([np.linspace(1.0, 0.4, 10), np.zeros(10), np.full(10, 0.6)], axis=1)
+    path = paths.bump(paths.figure_eight(200), 100, shift=(0.4, 0.0, 0.0), width=10.0)
+    for target in (line, path):
+        alone = np.array([Panda().ik_path(target[i : i + 1]).ok[0] for i in range(len(target))])
+        got = Panda().ik_path(target)
+        assert alone.any() and not alone.all()
+        assert_array_equal(got.ok, alone)
+        assert_allclose(got.pose, arm.fk(got.q), atol=1e-12)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_huge_targets_with_a_base_do_not_overflow():
+    """With a rotated or far base, the base-frame transform of a huge target overflowed: NaN
+    poses and errors, or (identity base) a solve aimed at the base itself."""
+    rot = np.eye(4)
+    rot[:3, :3] = quat_to_matrix(axis_angle_quat([0.0, 0.0, 1.0], np.pi / 4))
+    arm = Panda(rot)
+    P = paths.figure_eight(6)
+    P[3, :3] = [1.5e308, 1.5e308, 0.0]
+    res = arm.ik_path(P)
+    assert_array_equal(res.ok, [True, True, True, False, True, True])
+    assert res.position_error[3] == np.inf  # (the true error is past the largest double)
+    assert_allclose(res.pose, arm.fk(res.q), atol=1e-12)
+    for target in ([1.5e308, 1.5e308, 0.0], [1e308, 1e308, 0.0]):
+        r = Panda().ik_path([target])
+        assert not r.ok[0] and r.position_error[0] > 1e307
+        d = r.pose[0, :2] / np.linalg.norm(r.pose[0, :2])
+        assert_allclose(d, [2**-0.5, 2**-0.5], atol=1e-3)  # stretched towards the target
+    far = np.eye(4)
+    far[0, 3] = -1e308
+    r = Panda(far).ik_path([[1e308, 0.0, 0.5]])
+    assert not r.ok[0] and np.all(np.isfinite(r.pose)) and r.position_error[0] == np.inf
+
+
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: paths.grasp_poses([[0.5, 0, 0.3, 0, 0, 0, 0]]), "norm < 0.1"),
+        (lambda: paths.grasp_poses([[np.nan, 0, 0.3, 1, 0, 0, 0]]), "basket contains NaN"),
+        (lambda: paths.grasp_poses({}), "basket must be an array of real numbers"),
+        (lambda: paths.grasp_poses(paths.transport(3), half_width=-1.0), "half_width"),
+        (lambda: paths.bump(paths.figure_eight(10), 5, width=0.0), "width must be"),
+        (lambda: paths.bump(np.zeros(7), 0), r"poses must have shape \(T, 7\)"),
+        (lambda: paths.bump(paths.figure_eight(10), 2.0), "index must be an integer"),
+        (lambda: paths.bump(paths.figure_eight(10), 2, shift=(0, np.inf, 0)), "shift"),
+        (lambda: paths.figure_eight(2.5), "n must be an integer"),
+        (lambda: paths.figure_eight(10, center=(0, 0)), r"center must have shape \(3,\)"),
+        (lambda: paths.figure_eight(10, half_height=np.nan), "half_height"),
+        (lambda: paths.transport(0), "n must be >= 1"),
+        (lambda: paths.transport(5, lift="a"), "lift must be a number"),
+        (lambda: Panda(restarts=10**13), "restarts must be between 0 and 1000"),
+        (lambda: robots_bench.run(0), "repeats must be an integer >= 1"),
+    ],
+)
+def test_paths_and_bench_bad_input(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_robots_bench_refuses_zero_repeats(capsys):
+    with pytest.raises(SystemExit) as exc:
+        robots_bench.main(["--repeats", "0"])
+    assert exc.value.code == 2 and "--repeats must be at least 1" in capsys.readouterr().err
