@@ -39,6 +39,13 @@ def finite_array(x: ArrayLike, name: str, shape: tuple[int | None, ...]) -> NDAr
     return a
 
 
+def flag(x: object, name: str) -> bool:
+    """A boolean (``True``/``False`` or a NumPy bool; a string such as "no" is not one)."""
+    if not isinstance(x, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {x!r}")
+    return bool(x)
+
+
 def real(x: object, name: str) -> float:
     """A finite real number."""
     if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from robots._checks import flag
 from robots.panda import IKResult, Panda
 
 
@@ -91,6 +92,7 @@ class DualArm:
         right_poses, left_poses : (T, 7) or (T, 3) world targets, the same T for both.
         """
         # Validate everything first: a bad left input must not leave the right arm's cache moved.
+        warm_start = flag(warm_start, "warm_start")
         R = self.right.targets(right_poses, position_only)
         L = self.left.targets(left_poses, position_only)
         if len(R) != len(L):

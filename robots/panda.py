@@ -14,6 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dposv as _dposv
 
 from robots._checks import count as _count
+from robots._checks import flag as _flag
 from robots._checks import positive as _positive
 from robots._checks import real_array as _real
 from robots._checks import unit_quaternions as _unit_quat
@@ -275,6 +276,7 @@ class Panda:
         self, poses: ArrayLike, position_only: bool = False, orientation: ArrayLike | None = None
     ) -> NDArray[np.float64]:
         """Validated world targets (T, 7), quaternions normalised; see ``ik_path``."""
+        position_only = _flag(position_only, "position_only")
         P = _real(poses, "poses")
         if P.ndim != 2 or P.shape[1] not in (3, 7) or len(P) == 0:
             raise ValueError(f"poses must have shape (T, 7) or (T, 3) with T >= 1, got {P.shape}")
@@ -330,6 +332,7 @@ class Panda:
         change just made to pose t-1's solution, and falls back to starting from pose t-1 if it
         lands more than ``FLIP_GUARD`` rad away from it.
         """
+        warm_start = _flag(warm_start, "warm_start")
         target = self.targets(poses, position_only, orientation)
         qs = self.check_q(q0, "q0")
         with self._lock:

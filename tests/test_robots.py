@@ -422,6 +422,8 @@ def _with(idx: tuple, value: float) -> np.ndarray:
         ({"poses": [[0.5, 0, 0.4, "a", 1, 0, 0]]}, "poses must hold real numbers"),
         ({"poses": [[0.5, 0, 0.4], [0.5, 0]]}, "poses must be a rectangular array"),
         ({"poses": GOOD, "q0": "abc"}, "q0 must be an array of real numbers"),
+        ({"poses": GOOD, "position_only": "no"}, "position_only must be True or False"),
+        ({"poses": GOOD, "warm_start": np.ones(3)}, "warm_start must be True or False"),
     ],
 )
 def test_ik_bad_input(kwargs, match):
