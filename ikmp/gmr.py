@@ -14,6 +14,11 @@ from sklearn.mixture import GaussianMixture
 
 from ._validation import FloatArray
 
+#: Relative spread (standard deviation over the column's mean magnitude plus the largest spread
+#: of any column) up to which a column counts as constant in :meth:`GMR.fit`: far above the
+#: rounding level (1e-16), far below any spread a demonstration has.
+CONSTANT_SPREAD = 1e-12
+
 
 class GMR:
     """A Gaussian mixture over joint ``(input, output)`` samples, conditioned on the input.
@@ -26,7 +31,8 @@ class GMR:
         Seed of the EM fit.
     reg_covar : float
         Ridge added to every covariance, in units of the standardised data (columns are scaled to
-        unit variance before the fit, so this is scale free).
+        unit variance before the fit, so this is scale free; a constant column, one whose spread
+        is at the rounding level, see :data:`CONSTANT_SPREAD`, is left in its own units).
     """
 
     def __init__(
@@ -54,7 +60,11 @@ class GMR:
         self.input_dim_ = input_dim
         self.offset_ = X.mean(axis=0)
         scale = X.std(axis=0)
-        self.scale_ = np.where(scale > 0, scale, 1.0)
+        # A column whose spread is at the rounding level of the data is constant: standardised by
+        # that spread, the ridge would be relative to rounding noise (a constant orientation's
+        # tangent coordinates come out of the chart as 1e-16 noise), leaving a singular reference.
+        tiny = CONSTANT_SPREAD * (np.abs(self.offset_) + scale.max(initial=0.0))
+        self.scale_ = np.where(scale > tiny, scale, 1.0)
         Z = (X - self.offset_) / self.scale_
         means_init = None
         if phase is not None:

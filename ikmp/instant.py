@@ -508,7 +508,7 @@ class InstantKMP(KMPBase):
             try:
                 W = self._build_inverse(lam)  # the kernel cache is exact: kept
             except NotPositiveDefinite as exc:
-                raise ill_conditioned(exc) from None
+                raise ill_conditioned(exc, self._set) from None
         rho0 = list(self._rho0)
         rho0[w] = self._probe(W, lam, self._rng())
         if w:  # the kept query products were for the old inverse: they lapse

@@ -192,8 +192,19 @@ def all_or_nothing(models: Sequence[Any], change: Callable[[], None]) -> None:
         m._release(snap)
 
 
-def ill_conditioned(exc: NotPositiveDefinite) -> NotPositiveDefinite:
-    """The error of a refit whose matrix is not positive definite, saying why that happens."""
+def ill_conditioned(
+    exc: NotPositiveDefinite, points: ActiveSet | None = None
+) -> NotPositiveDefinite:
+    """The error of a refit whose matrix is not positive definite, saying why that happens.
+
+    With ``points`` holding no desired point, the reference alone is to blame: its covariances
+    are too small for the kernel (``lambda Sigma`` does not regularise ``K``)."""
+    if points is not None and not points.via:
+        var = float(np.min(np.linalg.eigvalsh(points.sigma))) if points.n else float("nan")
+        return NotPositiveDefinite(
+            f"{exc}: the reference's covariances are too small for the kernel (smallest "
+            f"variance {var:.3g}): increase lambda or rescale the outputs"
+        )
     return NotPositiveDefinite(
         f"{exc}: the desired points make the problem ill-conditioned "
         "(e.g. conflicting points at the same input with tiny covariance)"
@@ -697,7 +708,7 @@ class KMPBase(OnReference):
             if self.lambda_cov != self.lambda_mean:
                 self._Wc = self._build_inverse(self.lambda_cov)
         except NotPositiveDefinite as exc:
-            raise ill_conditioned(exc) from None
+            raise ill_conditioned(exc, self._set) from None
 
     # ------------------------------------------------------------------ exact products
     def _matvec(self, lam: float, X: FloatArray) -> FloatArray:

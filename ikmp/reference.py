@@ -10,7 +10,7 @@ from numpy.typing import ArrayLike
 from threadpoolctl import threadpool_limits
 
 from ._validation import FloatArray, as_count, as_finite, as_inputs, as_spd
-from .gmr import GMR
+from .gmr import CONSTANT_SPREAD, GMR
 
 #: Largest ``n_points`` of :meth:`ReferenceTrajectory.from_demos` (a KMP over more points would
 #: not fit in memory anyway).
@@ -195,6 +195,16 @@ class ReferenceTrajectory:
         # standardises each column, and a variance of data below ~1e-154 would underflow to 0.
         mag = np.max(np.abs(X), axis=0)
         exponent = np.round(np.log2(np.where(mag > 0, mag, 1.0))).astype(np.int64)
+        # An output column constant to rounding (its spread below CONSTANT_SPREAD of the largest
+        # output magnitude, e.g. the tangent coordinates of a constant orientation: rounding
+        # noise of 1e-16) keeps no scale of its own: the ridge it gets (reg_covar in the scaled
+        # units) would be relative to that rounding, and a variance of 1e-36 left K + lambda
+        # Sigma singular. It takes the largest scale of the other outputs.
+        out = np.arange(X.shape[1]) >= I
+        flat = out & (X.std(axis=0) <= CONSTANT_SPREAD * mag[out].max())
+        if flat.any():
+            others = exponent[out & ~flat]
+            exponent[flat] = others.max() if others.size else 0
         c = np.ldexp(1.0, exponent)
         X = X / c
         # More components than distinct samples cannot be fitted (k-means warns and EM collapses).

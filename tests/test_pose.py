@@ -1070,3 +1070,25 @@ def test_a_right_pose_dragged_in_small_steps_ends_as_a_fresh_fit() -> None:
     assert_allclose(a[:, :3], b[:, :3], atol=1e-9)
     assert float(np.degrees(P.quat_angle(a[:, 3:], b[:, 3:])).max()) < 1e-7
     assert dm.left.model.n_refits - refits <= 2  # (the drift guard's, not one a drag)
+
+
+@pytest.mark.parametrize("model", ["instant", "batch", "mixture"])
+def test_a_constant_orientation_is_learned(model: str) -> None:
+    """Demonstrations that keep one orientation (a very common task) left the chart's tangent
+    coordinates at rounding noise: the reference's rotation variance came out near 1e-37 and
+    iKMP and KMP refused to build (the mixture built a degenerate model)."""
+    t = np.linspace(0.0, 4.0, 60)
+    q = P.quat_normalize([0.3, 0.5, -0.2, 0.7])
+    demos = [
+        np.hstack(
+            [np.stack([0.3 * np.sin(t + a), 0.2 * np.cos(t), 0.1 * t], 1), np.tile(q, (60, 1))]
+        )
+        for a in (0.0, 0.1, 0.2)
+    ]
+    m = P.PoseKMP.from_demos([t] * 3, demos, model=model, n_points=30, n_components=4, kh=1.0)
+    assert np.sqrt(m.reference.sigma[:, 3:, 3:].diagonal(axis1=1, axis2=2)).min() > 1e-4
+    pose = m.predict_mean(np.array([[1.0], [2.5]]))
+    assert_allclose(np.abs(pose[:, 3:] @ q), 1.0, atol=1e-9)
+    vid = m.add_via_point(2.0, np.concatenate([[0.1, 0.2, 0.2], q]))
+    assert_allclose(m.predict_mean(np.array([[2.0]]))[0, :3], [0.1, 0.2, 0.2], atol=1e-4)
+    m.remove_via_point(vid)

@@ -215,3 +215,34 @@ BAD_DEMOS: list[tuple[str, dict[str, Any], str]] = [
 def test_bad_demos(kw: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         ikmp.ReferenceTrajectory.from_demos(**kw)
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-16])
+def test_output_column_constant_to_rounding_keeps_a_usable_variance(noise: float) -> None:
+    """A column constant up to rounding (a constant orientation's tangent coordinates come out
+    of the chart as 1e-16 noise) was scaled to its own rounding: its variance came out near
+    1e-36 and every model refused the reference as not positive definite."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 4.0, 60)
+    for level in (0.5, 1e-15):  # a constant position, a tangent coordinate of ~0
+        outs = [
+            np.stack([np.sin(t + a), level + noise * rng.standard_normal(60)], axis=1)
+            for a in (0.0, 0.1, 0.2)
+        ]
+        ref = ikmp.ReferenceTrajectory.from_demos([t] * 3, outs, n_points=30, n_components=4)
+        # reg_covar (1e-6) in the scale of the varying output (sin: 2^0)
+        assert_allclose(ref.sigma[:, 1, 1], 1e-6, rtol=1e-6)
+        for cls in (ikmp.KMP, ikmp.InstantKMP):
+            mean = cls(ref, kh=1.0).predict_mean(np.array([[1.0], [2.0]]))
+            assert_allclose(mean[:, 1], level, rtol=1e-3, atol=1e-12)  # (kernel shrinkage)
+
+
+def test_a_reference_too_precise_for_the_kernel_is_named() -> None:
+    """A reference whose covariances cannot regularise K is refused as such (it was blamed on
+    desired points, of which there were none)."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 4.0, 60)
+    outs = [np.stack([np.sin(t + a), 1e-8 * rng.standard_normal(60)], 1) for a in (0, 0.1, 0.2)]
+    ref = ikmp.ReferenceTrajectory.from_demos([t] * 3, outs, n_points=30, n_components=4)
+    with pytest.raises(ValueError, match="reference's covariances are too small for the kernel"):
+        ikmp.KMP(ref, kh=1.0)
