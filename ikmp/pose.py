@@ -79,6 +79,7 @@ large their finite components (the norm is taken without overflow); a quaternion
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple
@@ -86,11 +87,11 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._validation import FloatArray, as_finite, as_inputs
+from ._validation import FloatArray, as_count, as_finite, as_inputs
 from .instant import InstantKMP
 from .kmp import KMP, KMPBase, all_or_nothing
 from .mixture import MixtureKMP
-from .reference import ReferenceTrajectory
+from .reference import MAX_POINTS, ReferenceTrajectory, demo_list
 from .viapoints import ViaPoint, check_ids
 
 __all__ = [
@@ -417,6 +418,30 @@ def _check_within(ref: FloatArray, q: ArrayLike, name: str, what: str) -> None:
         )
 
 
+def _renamed(exc: ValueError, names: dict[str, str]) -> ValueError:
+    """``exc`` with the model's argument name it starts with (``mu_bar``, ``sigma_bars``, ...)
+    replaced by the pose API's (``pose_bar``, ``left_poses``, ...)."""
+    msg = str(exc)
+    for old, new in sorted(names.items(), key=lambda kv: -len(kv[0])):
+        if msg.startswith(old) and old != new:
+            return ValueError(new + msg[len(old) :])
+    return exc
+
+
+def _model_keywords(model: str, model_kw: dict[str, Any]) -> None:
+    """Refuse keywords the chosen model does not take (a ValueError naming them)."""
+    cls: type[Any] = {"instant": InstantKMP, "batch": KMP, "mixture": MixtureKMP}[model]
+    if model == "mixture":
+        return  # (MixtureKMP names unknown local keywords itself)
+    own = set(inspect.signature(cls.__init__).parameters) - {"self", "ref", "kh"}
+    unknown = sorted(set(model_kw) - own)
+    if unknown:
+        raise ValueError(
+            f"unknown parameter(s) {', '.join(unknown)} for model={model!r}; expected some of "
+            f"{', '.join(sorted(own))}"
+        )
+
+
 # ---------------------------------------------------------------------------- tangent chart
 @dataclass(frozen=True, eq=False)
 class TangentChart:
@@ -604,8 +629,9 @@ class PoseKMP:
         """
         if model not in ("instant", "batch", "mixture"):
             raise ValueError(f"model must be 'instant', 'batch' or 'mixture', got {model!r}")
-        if isinstance(inputs, np.ndarray) or isinstance(poses, np.ndarray):
-            inputs, poses = list(inputs), list(poses)
+        _model_keywords(model, model_kw)
+        n_points = as_count(n_points, "n_points", 2, MAX_POINTS)
+        inputs, poses = demo_list(inputs, "inputs"), demo_list(poses, "poses")
         if len(inputs) == 0 or len(inputs) != len(poses):
             raise ValueError(
                 f"need as many input as pose demonstrations (>= 1), got {len(inputs)} and "
@@ -649,22 +675,18 @@ class PoseKMP:
             for h, s in enumerate(S_list):
                 _check_within(q_ref, s[:, 3:], f"inputs[{h}]", _INPUT_REF)
             S_list = [canonicalize_pose_inputs(s, q_ref) for s in S_list]
-            if int(n_points) >= 2:  # else from_demos reports it
-                grid = np.linspace(0.0, 1.0, int(n_points))
-                s_query = np.mean(
-                    [
-                        np.stack(
-                            [
-                                np.interp(grid, np.linspace(0.0, 1.0, len(s)), s[:, j])
-                                for j in range(7)
-                            ],
-                            axis=1,
-                        )
-                        for s in S_list
-                    ],
-                    axis=0,
-                )
-                s_query[:, 3:] = quat_normalize(s_query[:, 3:], "mean input quaternion")
+            grid = np.linspace(0.0, 1.0, n_points)
+            s_query = np.mean(
+                [
+                    np.stack(
+                        [np.interp(grid, np.linspace(0.0, 1.0, len(s)), s[:, j]) for j in range(7)],
+                        axis=1,
+                    )
+                    for s in S_list
+                ],
+                axis=0,
+            )
+            s_query[:, 3:] = quat_normalize(s_query[:, 3:], "mean input quaternion")
         ref = ReferenceTrajectory.from_demos(
             S_list,
             outs,
@@ -757,11 +779,8 @@ class PoseKMP:
         base = self.model.models[0] if isinstance(self.model, MixtureKMP) else self.model
         try:
             return base._check_point(s, mu, sigma_bar)
-        except ValueError as exc:  # s and mu passed: the refusal names sigma_bar
-            msg = str(exc)
-            if msg.startswith("sigma_bar"):
-                msg = names[2] + msg[len("sigma_bar") :]
-            raise ValueError(msg) from None
+        except ValueError as exc:  # s passed: the refusal names mu_bar (too large) or sigma_bar
+            raise _renamed(exc, {"mu_bar": names[1], "sigma_bar": names[2]}) from None
 
     def add_via_point(
         self, s_bar: ArrayLike, pose_bar: ArrayLike, sigma_bar: ArrayLike | None = None
@@ -782,7 +801,10 @@ class PoseKMP:
         """
         s = self._one_input(s_bar)
         mu = self._tangent(pose_bar)
-        return self.model.add_via_point(s, mu, sigma_bar)
+        try:
+            return self.model.add_via_point(s, mu, sigma_bar)
+        except ValueError as exc:
+            raise _renamed(exc, {"mu_bar": "pose_bar"}) from None
 
     def add_via_points(
         self,
@@ -812,14 +834,15 @@ class PoseKMP:
         try:
             return self.model.add_via_points(S, self.chart.to_tangent(P), sigma_bars)
         except ValueError as exc:
-            msg = str(exc)
-            if not msg.startswith("sigma_bars") or names[2] == "sigma_bars":
-                raise
-            raise ValueError(names[2] + msg[len("sigma_bars") :]) from None
+            raise _renamed(exc, {"mu_bars": names[1], "sigma_bars": names[2]}) from None
 
     def move_via_point(self, vid: int, pose_bar: ArrayLike) -> None:
         """Change only the desired pose (7,) of point ``vid``."""
-        self.model.move_via_point(vid, self._tangent(pose_bar))
+        mu = self._tangent(pose_bar)
+        try:
+            self.model.move_via_point(vid, mu)
+        except ValueError as exc:
+            raise _renamed(exc, {"mu_bar": "pose_bar"}) from None
 
     def remove_via_point(self, vid: int) -> None:
         """Remove point ``vid``."""
@@ -957,6 +980,18 @@ class DualArmPoseKMP:
         0.30 m basket drops to 0.18 m. The defaults here give 11 mm (iKMP; 27 mm MiKMP) and a
         carry distance of 0.29-0.33 m after adapting to the bottom basket.
         """
+        for name, kw in (("right_kw", right_kw), ("left_kw", left_kw)):
+            if kw is not None and not isinstance(kw, dict):
+                raise ValueError(f"{name} must be a dict of model keywords, got {kw!r}")
+            reserved = sorted(set(kw or {}) & {"kh", "pose_input", "model", "n_points"})
+            if reserved:
+                raise ValueError(
+                    f"{name} may not set {', '.join(reserved)} (arguments of from_demos itself: "
+                    f"kh_right / kh_left, model, n_points)"
+                )
+        times = demo_list(times, "times")
+        right_poses = demo_list(right_poses, "right_poses")
+        left_poses = demo_list(left_poses, "left_poses")
         n = len(times)
         if len(right_poses) != n or len(left_poses) != n:
             raise ValueError(
@@ -991,6 +1026,7 @@ class DualArmPoseKMP:
     def from_transport(cls, demos: Any, **kw: Any) -> DualArmPoseKMP:
         """Learn both arms from :func:`ikmp.datasets.transport` demonstrations (a
         ``TransportDemos``); ``kw`` as for :meth:`from_demos`."""
+        _transport_demos(demos)
         if demos.left.inputs[0].shape[-1] != 7:
             raise ValueError("the left arm's demonstrations must have 7-D pose inputs")
         if len(demos.left.inputs) != len(demos.right.outputs):
@@ -1011,6 +1047,9 @@ class DualArmPoseKMP:
     ) -> DualArmPoseKMP:
         """The same task with the arms' hyperparameters changed (``right``, ``left``: keyword
         dicts as for :meth:`PoseKMP.clone`); desired points and ids are kept."""
+        for name, kw in (("right", right), ("left", left)):
+            if kw is not None and not isinstance(kw, dict):
+                raise ValueError(f"{name} must be a dict of hyperparameters, got {kw!r}")
         new = DualArmPoseKMP(self.right.clone(**(right or {})), self.left.clone(**(left or {})))
         new._pairs = {
             k: _Pair(p.right_id, p.left_id, p.right_pose.copy()) for k, p in self._pairs.items()
@@ -1186,6 +1225,15 @@ class DualArmPoseKMP:
         return f"DualArmPoseKMP(right={self.right!r}, left={self.left!r})"
 
 
+def _transport_demos(demos: Any) -> None:
+    """Refuse what is not a ``TransportDemos`` (of :func:`ikmp.datasets.transport`)."""
+    need = ("right", "left", "times", "start", "top", "bottom")
+    if not all(hasattr(demos, a) for a in need):
+        raise ValueError(
+            f"demos must be a TransportDemos (ikmp.datasets.transport), got {type(demos).__name__}"
+        )
+
+
 def transport_desired_points(
     demos: Any, basket: Literal["top", "bottom"] = "bottom"
 ) -> dict[str, tuple[float, FloatArray, FloatArray]]:
@@ -1196,6 +1244,7 @@ def transport_desired_points(
     """
     if basket not in ("top", "bottom"):
         raise ValueError(f"basket must be 'top' or 'bottom', got {basket!r}")
+    _transport_demos(demos)
     events = getattr(demos, basket)
     out: dict[str, tuple[float, FloatArray, FloatArray]] = {
         "start": (float(demos.times["start"]), demos.start["right"], demos.start["left"])

@@ -129,7 +129,7 @@ class ReferenceTrajectory:
         reg_covar : float
             Ridge of the GMM covariances, relative to the data's per-column variance.
         """
-        inputs, outputs = _demo_list(inputs, "inputs"), _demo_list(outputs, "outputs")
+        inputs, outputs = demo_list(inputs, "inputs"), demo_list(outputs, "outputs")
         if len(inputs) == 0 or len(inputs) != len(outputs):
             raise ValueError(
                 f"inputs and outputs must hold as many demonstrations (>= 1), got {len(inputs)} "
@@ -233,7 +233,7 @@ class ReferenceTrajectory:
             ) from None
 
 
-def _demo_list(demos: Any, name: str) -> list[Any]:
+def demo_list(demos: Any, name: str) -> list[Any]:
     """The demonstrations as a list (a sequence, an iterable or an (H, T, F) array)."""
     if isinstance(demos, (str, bytes)) or not isinstance(demos, Iterable):
         raise ValueError(

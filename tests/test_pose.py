@@ -1092,3 +1092,69 @@ def test_a_constant_orientation_is_learned(model: str) -> None:
     vid = m.add_via_point(2.0, np.concatenate([[0.1, 0.2, 0.2], q]))
     assert_allclose(m.predict_mean(np.array([[2.0]]))[0, :3], [0.1, 0.2, 0.2], atol=1e-4)
     m.remove_via_point(vid)
+
+
+def _arms() -> tuple[Any, Any]:
+    d = transport(n_demos=3, n_samples=100, random_state=0)
+    return d, P.DualArmPoseKMP.from_transport(d, model="batch", n_points=40)
+
+
+@pytest.mark.parametrize("n_points", [None, float("inf"), float("nan"), [40], 10**13, 1])
+def test_pose_inputs_refuse_a_bad_n_points(n_points: Any) -> None:
+    """With pose inputs, n_points went through int() and np.linspace before it was checked:
+    TypeError, OverflowError, a message naming nothing, or a 72 TiB allocation."""
+    d = transport(n_demos=3, n_samples=100, random_state=0)
+    with pytest.raises(ValueError, match="n_points"):
+        P.PoseKMP.from_demos(d.left.inputs, d.left.outputs, n_points=n_points, kh=10.0)
+
+
+def test_pose_constructors_refuse_wrong_types() -> None:
+    """Each of these raised TypeError or AttributeError."""
+    d, dm = _arms()
+    cases = [
+        (lambda: P.PoseKMP.from_demos(None, d.right.outputs, kh=1.0), "inputs must be a list"),
+        (
+            lambda: P.PoseKMP.from_demos(
+                d.right.inputs, d.right.outputs, model="batch", n_points=40, kh=1.0, n_models=3
+            ),
+            "unknown parameter.*n_models.*model='batch'",
+        ),
+        (
+            lambda: P.DualArmPoseKMP.from_transport(
+                d, model="batch", n_points=40, right_kw={"kh": 2.0}
+            ),
+            "right_kw may not set kh",
+        ),
+        (lambda: P.DualArmPoseKMP.from_transport(d, left_kw=5), "left_kw must be a dict"),
+        (lambda: P.DualArmPoseKMP.from_transport(None), "demos must be a TransportDemos"),
+        (lambda: P.transport_desired_points(None), "demos must be a TransportDemos"),
+        (lambda: dm.clone(right=5), "right must be a dict"),
+    ]
+    for call, match in cases:
+        with pytest.raises(ValueError, match=match):
+            call()
+    gen = P.PoseKMP.from_demos(
+        (x for x in d.right.inputs), iter(d.right.outputs), model="batch", n_points=40, kh=1.0
+    )
+    assert gen.model.ref.n_points == 40  # (iterables are taken, as elsewhere)
+
+
+def test_pose_refusals_name_the_pose_arguments() -> None:
+    """A too-large position was reported under the model's names mu_bar / mu_bars."""
+    d, dm = _arms()
+    t, r, left = P.transport_desired_points(d)["pick"]
+    far = left.copy()
+    far[0] = 1e200
+    before = dm.left.predict_mean(np.array([r]))
+    for call, name in (
+        (lambda: dm.add_via_point(t, r, far), "left_pose"),
+        (lambda: dm.right.add_via_point(t, far), "pose_bar"),
+        (lambda: dm.add_via_points([t], r[None], far[None]), "left_poses"),
+    ):
+        with pytest.raises(ValueError, match=rf"^{name}\b.*at most") as exc:
+            call()
+        assert "mu_bar" not in str(exc.value)
+    vid = dm.right.add_via_point(t, r)
+    with pytest.raises(ValueError, match=r"^pose_bar\b"):
+        dm.right.move_via_point(vid, far)
+    assert_allclose(dm.left.predict_mean(np.array([r])), before, rtol=0, atol=0)
