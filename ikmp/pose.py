@@ -1026,7 +1026,9 @@ class DualArmPoseKMP:
     def from_transport(cls, demos: Any, **kw: Any) -> DualArmPoseKMP:
         """Learn both arms from :func:`ikmp.datasets.transport` demonstrations (a
         ``TransportDemos``); ``kw`` as for :meth:`from_demos`."""
-        _transport_demos(demos)
+        _transport_demos(demos, ("right", "left"))
+        for arm in (demos.right, demos.left):
+            _transport_demos(arm, ("inputs", "outputs"))
         if demos.left.inputs[0].shape[-1] != 7:
             raise ValueError("the left arm's demonstrations must have 7-D pose inputs")
         if len(demos.left.inputs) != len(demos.right.outputs):
@@ -1225,9 +1227,9 @@ class DualArmPoseKMP:
         return f"DualArmPoseKMP(right={self.right!r}, left={self.left!r})"
 
 
-def _transport_demos(demos: Any) -> None:
-    """Refuse what is not a ``TransportDemos`` (of :func:`ikmp.datasets.transport`)."""
-    need = ("right", "left", "times", "start", "top", "bottom")
+def _transport_demos(demos: Any, need: tuple[str, ...]) -> None:
+    """Refuse what is not a ``TransportDemos`` (of :func:`ikmp.datasets.transport`): an object
+    without the attributes ``need``."""
     if not all(hasattr(demos, a) for a in need):
         raise ValueError(
             f"demos must be a TransportDemos (ikmp.datasets.transport), got {type(demos).__name__}"
@@ -1244,7 +1246,7 @@ def transport_desired_points(
     """
     if basket not in ("top", "bottom"):
         raise ValueError(f"basket must be 'top' or 'bottom', got {basket!r}")
-    _transport_demos(demos)
+    _transport_demos(demos, ("times", "start", basket))
     events = getattr(demos, basket)
     out: dict[str, tuple[float, FloatArray, FloatArray]] = {
         "start": (float(demos.times["start"]), demos.start["right"], demos.start["left"])
