@@ -825,7 +825,7 @@ class TabApp:
             parts.append(
                 "**clear**: the end-effector path misses every obstacle"
                 if n == 0
-                else f"**collision**: the end-effector path meets an obstacle at {n} points"
+                else f"**collision**: the end-effector path meets an obstacle in {n} of its steps"
             )
         self.readout.content = "  \n".join(parts)
 
@@ -1066,17 +1066,24 @@ class TabApp:
             pass
 
     # ------------------------------------------------------------------ via-points (worker)
+    def _check_free(self, name: str, times: list[float], what: str = "") -> None:
+        """Refuse a new point of track ``name`` at any of ``times`` where a via-point is: eq. (5)
+        would make it replace that one (hidden, its gizmo dead)."""
+        s = self._session()
+        zeta = 0.5 * float(np.min(np.diff(s.task.tracks[name].ref.s[:, 0])))
+        for t in times:
+            for vid, v in s.via.items():
+                if v.track == name and abs(float(v.s[0]) - t) < zeta:
+                    raise ValueError(
+                        (f"{what}: " if what else "")
+                        + f"via-point {vid} is already at t = {float(v.s[0]):g} s: drag it, or "
+                        "delete it first (a second one there would replace it, eq. 5)"
+                    )
+
     def _add_at(self, t: float) -> None:
         s = self._session()
         name = "right" if "right" in s.task.tracks else "main"
-        # Eq. (5) would make a point this close replace the one there (hidden, its gizmo dead).
-        zeta = 0.5 * float(np.min(np.diff(s.task.tracks[name].ref.s[:, 0])))
-        for vid, v in s.via.items():
-            if v.track == name and abs(float(v.s[0]) - t) < zeta:
-                raise ValueError(
-                    f"via-point {vid} is already at t = {float(v.s[0]):g} s: drag it, or delete "
-                    "it first (a second one there would replace it, eq. 5)"
-                )
+        self._check_free(name, [t])
         y = s.mean_at(name, t)
         self._act({"type": "add", "track": name, "s": [t], "y": y.tolist()})
 
@@ -1100,6 +1107,10 @@ class TabApp:
             if len(before):
                 t = float(before[-1])
                 note = f" at t = {t:g} s (the last frame, {t_end:g} s, ends the motion)"
+        # (the guidance's two points, as Session._do_guidance places them)
+        self._check_free(
+            "main", [t, min(t + T.GUIDANCE_DT, t_end)], f"guidance {direction} refused"
+        )
         self._act({"type": "guidance", "direction": direction, "at": t})
         if note:
             self.info(f"guidance {direction} applied{note}")

@@ -406,6 +406,22 @@ class WritingTask(Task):
 
 
 # ------------------------------------------------------------------------------- obstacle
+def _segment_distances(P: FloatArray, c: FloatArray) -> FloatArray:
+    """(Q,) distance from ``c`` (3,) to each segment ``P[i] P[i + 1]`` of the polyline ``P``
+    ``(Q, 3)`` (the last: to ``P[-1]``)."""
+    A = np.asarray(P, dtype=np.float64)
+    AB = np.concatenate([A[1:], A[-1:]]) - A
+    L2 = np.einsum("ij,ij->i", AB, AB)
+    u = np.einsum("ij,ij->i", c - A, AB) / np.where(L2 > 0, L2, 1.0)
+    closest = A + np.clip(u, 0.0, 1.0)[:, None] * AB
+    return np.asarray(np.linalg.norm(closest - c, axis=1), dtype=np.float64)
+
+
+def _path_distance(P: FloatArray, c: FloatArray) -> float:
+    """Distance from ``c`` to the polyline ``P``."""
+    return float(_segment_distances(P, c).min())
+
+
 class ObstacleTask(Task):
     """The 3-D figure eight with obstacles across the demonstrated path (N = 100, time input)."""
 
@@ -426,7 +442,7 @@ class ObstacleTask(Task):
         self.defaults = Params((2.0,), (2.0,), 4)
         # Obstacles sit on the demonstrated path near each opening guidance, where the path
         # adapted by that guidance (the paper's two desired points) clears them best; their radius
-        # is 60 % of that clearance.
+        # is 80 % of that clearance (to the drawn path: its segments, as collisions checks).
         self.guidance_times = (2.0, 6.5)
         self.guidance_dirs = ("up", "up")
         self.obstacles = self._place_obstacles(ref)
@@ -448,12 +464,12 @@ class ObstacleTask(Task):
             for tau in np.linspace(-0.5, 2.0, 51):
                 i = int(np.argmin(np.abs(ref.s[:, 0] - (t + tau))))
                 c = ref.mu[i]
-                clearance = float(np.min(np.linalg.norm(adapted - c, axis=1)))
+                clearance = _path_distance(adapted, c)  # (to the drawn path, see collisions)
                 if clearance > best_c:
                     best, best_c = c.copy(), clearance
             assert best is not None
             # on the demonstrated path (the reproduction hits it), clear of the adapted path
-            out.append((best, float(np.clip(0.6 * best_c, 0.012, OBSTACLE_RADIUS))))
+            out.append((best, float(min(0.8 * best_c, OBSTACLE_RADIUS))))
         return out
 
     def opening(self) -> list[dict[str, Any]]:
@@ -465,10 +481,12 @@ class ObstacleTask(Task):
         ]
 
     def collisions(self, P: FloatArray) -> NDArray[np.bool_]:
-        """(Q,) whether each world position of ``P`` ``(Q, 3)`` is inside an obstacle."""
+        """(Q,) whether the path through the world positions ``P`` ``(Q, 3)`` meets an obstacle
+        at each position or on its way to the next (a straight segment, as the path is drawn:
+        samples can lie farther apart than an obstacle is wide)."""
         hit = np.zeros(len(P), dtype=bool)
         for c, r in self.obstacles:
-            hit |= np.linalg.norm(P - c, axis=1) < r
+            hit |= _segment_distances(P, c) < r
         return hit
 
 

@@ -1012,3 +1012,24 @@ def test_a_huge_field_in_a_session_file_is_refused_before_it_is_converted(
     s = Session("writing")
     with pytest.raises(ValueError, match="must have 2 values, got 3"):
         s.apply({k: v for k, v in doc["actions"][-1].items() if k != "t"})
+
+
+def test_obstacle_check_follows_the_drawn_segments() -> None:
+    """Samples of the adapted path lie up to about 0.1 m apart, farther than an obstacle is
+    wide: the readout said "clear" while the drawn segment between two samples passed through
+    an obstacle. The check (and the obstacles' size) now follow the segments."""
+    s = Session("obstacle")
+    task = s.task
+    assert isinstance(task, T.ObstacleTask)
+    c, r = task.obstacles[0]
+    side, up = np.array([0.0, 3 * r, 0.0]), np.array([0.0, 0.0, 2 * r])
+    jump = np.stack([c - side, c + side])  # both samples outside
+    assert np.all(np.linalg.norm(jump - c, axis=1) > r)
+    assert task.collisions(jump)[0] and not task.collisions(jump + up).any()
+    adapted = task.world("main", s.pred["main"].mean)
+    assert not task.collisions(adapted).any()
+    assert task.collisions(task.tracks["main"].ref.mu).any()  # the reproduction meets them
+    for c, r in task.obstacles:
+        A, B = adapted[:-1], adapted[1:]
+        u = np.clip(np.einsum("ij,ij->i", c - A, B - A) / np.einsum("ij,ij->i", B - A, B - A), 0, 1)
+        assert np.min(np.linalg.norm(A + u[:, None] * (B - A) - c, axis=1)) > r

@@ -379,12 +379,35 @@ def test_obstacle_task_guidance_buttons(connect: Any) -> None:
     assert task.collisions(np.asarray(ref)).any()
     assert not task.collisions(task.world("main", s.pred["main"].mean)).any()
     assert wait_until(lambda: "misses every obstacle" in app.readout.content, 10)
+    app.playing = False
+    time.sleep(0.1)
+    app.frame = 50  # t = 5.05 s: no via-point at it or 1 s later
     n = len(s.via)
     c.click("Guide", "left")
     assert wait_until(lambda: len(app.session.via) == n + 2, 30)
     a = app.session.log[-1]
     assert a["type"] == "guidance" and a["direction"] == "left"
     assert app.errors == []
+
+
+def test_guidance_onto_a_via_point_is_refused(connect: Any) -> None:
+    """Guidance whose points fall at a via-point's time replaced it (eq. 5) with no message; its
+    gizmo stayed on screen and moved nothing. It is refused, as a second add there is."""
+    c, app = connect()
+    c.set_gui("Task", "obstacle")
+    assert wait_until(lambda: app.session.task.name == "obstacle", 60) and app.wait_idle(60)
+    app.playing = False
+    time.sleep(0.1)
+    s = app.session
+    times = {round(float(v.s[0]), 6): vid for vid, v in s.via.items()}
+    app.frame = 20  # t = 2.02 s: the opening's point at 2 s is within zeta
+    grid = s.pred["main"].S[:, 0]
+    assert any(abs(grid[20] - tv) < 0.5 * np.min(np.diff(grid)) for tv in times)
+    n, log = len(s.via), len(s.log)
+    c.click("Guide", "down")
+    assert wait_until(lambda: any("guidance down refused" in e for e in app.errors), 20)
+    assert app.wait_idle(20) and len(app.session.via) == n and len(app.session.log) == log
+    assert "already at t = 2 s" in app.errors[-1]
 
 
 def test_transport_basket_and_hand_perturbation(connect: Any) -> None:
