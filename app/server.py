@@ -1566,8 +1566,14 @@ class TabApp:
         if cam is not None:  # the page opens on the task's view (else viser's far default)
             from viser import _messages as vm
 
-            conn.queue_message(vm.SetCameraPositionMessage(tuple(cam[0]), initial=True))
-            conn.queue_message(vm.SetCameraLookAtMessage(tuple(cam[1]), initial=True))
+            # Into the recording only (viser 1.1.1's serializer): sent to the live tab, an
+            # initial camera becomes the view every later rebuild resets to (the next task's
+            # camera was lost).
+            for msg in (
+                vm.SetCameraPositionMessage(tuple(cam[0]), initial=True),
+                vm.SetCameraLookAtMessage(tuple(cam[1]), initial=True),
+            ):
+                rec._insert_message(msg)
         try:
             if not self._replay_bytes(data, "instant", record=rec):
                 self.info(self.status.content + "  \nNo HTML exported.")

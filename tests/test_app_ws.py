@@ -483,6 +483,10 @@ def test_export_replay_as_standalone_html(connect: Any) -> None:
     )
     assert body.lstrip().lower().startswith(b"<!doctype html") and len(body) > 100_000
     assert app.wait_idle(30) and app.errors == []
+    # The page's camera went into the recording only: sent to the tab as its initial camera,
+    # every later rebuild (a task switch) reset the view to the exported task's.
+    sent = [m for _, m in c.messages[i0:] if str(m.get("type", "")).startswith("SetCamera")]
+    assert not [m for m in sent if m.get("initial")], sent
     assert app.session.method == "KMP" and app.g_method.value == "KMP"
     assert app.session.params.kh == (35.0,) and app.g_kh[0].value == "35"
 
