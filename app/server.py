@@ -88,6 +88,9 @@ PARAMS_COMPLAIN_S = 1.5
 REBUILDS = frozenset({"task", "letter", "method", "upload", "load", "replay", "html"})
 #: Commands after which the pickers (and, after a load or replay, the hyperparameter fields)
 #: show the session's values again: a pick refused or overtaken by another leaves none shown.
+#: The letter picker's entry while the writing task runs on uploaded demos.
+UPLOADED_CHOICE = "(uploaded demos)"
+
 PICKS = frozenset({"task", "letter", "method", "upload", "open", "load", "replay", "html"})
 #: A pick still waiting in the queue is replaced by a newer pick of the same group.
 COALESCE = {"task": "task", "letter": "task", "method": "method"}
@@ -552,8 +555,12 @@ class TabApp:
         )
         self.g_letter.on_update(
             U(
-                lambda e: self.post(
-                    "letter", lambda v=str(e.target.value): self._open_task("writing", v)
+                lambda e: (
+                    None
+                    if e.target.value == UPLOADED_CHOICE  # (the current demos: nothing to open)
+                    else self.post(
+                        "letter", lambda v=str(e.target.value): self._open_task("writing", v)
+                    )
                 )
             )
         )
@@ -644,8 +651,7 @@ class TabApp:
         self.g_basket_folder.visible = task.name == "transport"
         self.g_letters_folder.visible = task.name == "writing"
         self.g_task.value = task.name
-        if task.name == "writing" and task.label in self.g_letter.options:
-            self.g_letter.value = task.label
+        self._show_letter(task)
         self.g_method.value = s.method
         with self.g_params_folder:
             self.g_kh: list[Any] = []
@@ -1008,6 +1014,20 @@ class TabApp:
             + f", local models = {s.params.n_models}"
         )
 
+    def _show_letter(self, task: T.Task) -> None:
+        """The letter picker at the writing task's letter; for uploaded demos, at an entry that
+        says so (left at the old letter, that letter could not be picked again: no change)."""
+        if task.name != "writing":
+            return
+        letters = tuple(T.letter_choices())
+        uploaded = task.label == T.UPLOAD_NAME
+        options = (UPLOADED_CHOICE, *letters) if uploaded else letters
+        if tuple(self.g_letter.options) != options:
+            self.g_letter.options = options
+        value = UPLOADED_CHOICE if uploaded else task.label
+        if value in options and self.g_letter.value != value:
+            self.g_letter.value = value
+
     def _show_session_values(self, fields: bool) -> None:
         """Set the task, letter and method pickers to what the session uses, and with
         ``fields`` the hyperparameter fields too: after a pick that was refused, overtaken by a
@@ -1017,10 +1037,7 @@ class TabApp:
             return
         if self.g_task.value != s.task.name:
             self.g_task.value = s.task.name
-        label = getattr(s.task, "label", None)
-        if s.task.name == "writing" and label in self.g_letter.options:
-            if self.g_letter.value != label:
-                self.g_letter.value = label
+        self._show_letter(s.task)
         if self.g_method.value != s.method:
             self.g_method.value = s.method
         if not fields or len(self._param_fields) != 2 * len(s.params.kh):

@@ -209,6 +209,13 @@ def test_a_good_upload_switches_the_letter(connect: Any) -> None:
     assert app.wait_idle(30)
     assert app.session.task.label == "upload" and app.errors == []
     assert app.session.task.demos.n_demos == 3
+    # The picker says so (it stayed at G, and picking G again then did nothing), and G opens.
+    from app.server import UPLOADED_CHOICE
+
+    assert app.g_letter.value == UPLOADED_CHOICE
+    c.set_gui("Letter", "G")
+    assert wait_until(lambda: app.session.task.label == "G", 30) and app.wait_idle(30)
+    assert app.g_letter.value == "G" and UPLOADED_CHOICE not in app.g_letter.options
 
 
 def _bad_session_bytes(kind: str, good: dict) -> bytes:
