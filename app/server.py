@@ -807,8 +807,12 @@ class TabApp:
                 return f"{vid}: {v.track} t={v.s[0]:.2f} s"
             return f"{vid}: {v.track} (at a right-arm pose)"  # (its input is a 7-D pose)
 
-        opts = tuple(label(vid, v) for vid, v in s.via.items()) or ("none",)
+        # "none" first: a deleted point's entry gives way to no selection (viser takes the first
+        # option), not to another point that the next "Delete selected" would remove.
+        opts = ("none", *(label(vid, v) for vid, v in s.via.items()))
+        current = self.g_select.value
         self.g_select.options = opts
+        self.g_select.value = current if current in opts else "none"
 
     def _readout(self, extra: dict[str, float] | None = None) -> None:
         s = self.session

@@ -584,6 +584,11 @@ def test_add_and_delete_a_via_point_from_the_page(connect: Any) -> None:
     c.click("Delete selected")
     assert wait_until(lambda: vid not in app.session.via, 20)
     assert len(app.session.via) == n and app.errors == []
+    # The selection is then none: it moved to another point, which a second click deleted.
+    assert app.wait_idle(20) and app.g_select.value == "none"
+    c.click("Delete selected")
+    assert wait_until(lambda: any("no via-point selected" in e for e in app.errors), 20)
+    assert len(app.session.via) == n
 
 
 # ---------------------------------------------------------------------------- audit defects
@@ -912,7 +917,8 @@ def test_a_stopped_startup_replay_lists_its_via_points(tmp_path: Path) -> None:
         assert wait_until(lambda: app._long is None, 60) and app.wait_idle(60)
         assert "keeps the session up to that action" in app.status.content, app.status.content
         vids = sorted(app.session.via)
-        assert vids and [int(o.split(":")[0]) for o in app.g_select.options] == vids
+        assert app.g_select.options[0] == "none"
+        assert vids and [int(o.split(":")[0]) for o in app.g_select.options[1:]] == vids
         assert sorted(app.scene.gizmos) == vids
     finally:
         c.close()
