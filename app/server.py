@@ -88,6 +88,9 @@ PARAMS_COMPLAIN_S = 1.5
 REBUILDS = frozenset({"task", "letter", "method", "upload", "load", "replay", "html"})
 #: Commands after which the pickers (and, after a load or replay, the hyperparameter fields)
 #: show the session's values again: a pick refused or overtaken by another leaves none shown.
+#: Largest displacement (m) of the right hand by the perturbation gizmo (transport task).
+MAX_PERTURB = 0.3
+
 #: The letter picker's entry while the writing task runs on uploaded demos.
 UPLOADED_CHOICE = "(uploaded demos)"
 
@@ -907,12 +910,18 @@ class TabApp:
                 a: dict[str, Any] = {"type": "task", "task": name}
                 if letter is not None:
                     a["letter"] = letter
+                before = s.method
                 s.apply(a)
         finally:
             if note is not None:
                 note.remove()
         self._install(s, f"Drawing the {name} task")
-        self.info(s.task.describe() or f"The {name} task")
+        msg = s.task.describe() or f"The {name} task"
+        if self.session is s and "before" in locals() and before != s.method:
+            msg += (
+                f"  \n{before} takes time input and vector outputs only: this task runs {s.method}"
+            )
+        self.info(msg)
 
     def _open_default(self) -> None:
         """The tab's default task, on a fresh session (after a failed opening)."""
@@ -1012,10 +1021,16 @@ class TabApp:
             val = s.params.kh[i] if j % 2 == 0 else s.params.lam[i]
             fields.append((h, label, val, str(h.value), rng))
         self._param_fields = fields
+        unused = {
+            "ProMP": "ProMP uses none of them (its basis functions are fixed)",
+            "KMP": "local models count for MiKMP only",
+            "iKMP": "local models count for MiKMP only",
+        }.get(s.method)
         self.info(
             "Hyperparameters applied: "
             + ", ".join(f"{f[1]} = {f[2]:g}" for f in fields)
             + f", local models = {s.params.n_models}"
+            + (f"  \n({unused})" if unused else "")
         )
 
     def _show_letter(self, task: T.Task) -> None:
@@ -1190,12 +1205,18 @@ class TabApp:
             raise ValueError("the page sent a hand position that is not finite")
         k = min(self.frame, len(s.pred["right"].mean) - 1)
         planned = s.pred["right"].mean[k, :3]
-        delta = np.clip(pos - planned, -0.3, 0.3)
-        if np.linalg.norm(delta) > 0.3:
-            delta *= 0.3 / np.linalg.norm(delta)
+        wanted = pos - planned
+        delta = np.clip(wanted, -MAX_PERTURB, MAX_PERTURB)
+        if np.linalg.norm(delta) > MAX_PERTURB:
+            delta *= MAX_PERTURB / np.linalg.norm(delta)
         s.apply({"type": "perturb", "delta": delta.tolist()})
         end = phase == "end"
         self._after_model(full=end, fast=not end)
+        if end and np.linalg.norm(wanted - delta) > 1e-9:
+            self.info(
+                f"The hand is held {MAX_PERTURB:g} m from its planned pose at most (dragged "
+                f"{float(np.linalg.norm(wanted)):.2f} m)"
+            )
 
     # ------------------------------------------------------------------ scene refresh
     def _after_model(self, full: bool, fast: bool = False) -> None:

@@ -450,6 +450,14 @@ def test_transport_basket_and_hand_perturbation(connect: Any) -> None:
     assert_allclose(seg[:, 0], shown[:-1], atol=1e-6)
     right_z = app._plots[("right", 2)].data[2]
     assert_allclose(right_z, s.shown_mean("right")[:, 2], atol=1e-12)
+    assert app.errors == [] and "held" not in app.status.content
+    # A drag past the limit is held there, and the page says so (it was held silently).
+    far = s.pred["right"].mean[frame, :3] + np.array([0.0, 0.0, 1.0])
+    c.drag("/perturb/right_hand", far, owner, "start")
+    c.drag("/perturb/right_hand", far, owner, "end")
+    assert wait_until(lambda: abs(app.session.perturbation[2] - 0.3) < 1e-9, 30)
+    assert app.wait_idle(30)
+    assert "held 0.3 m from its planned pose at most (dragged 1.00 m)" in app.status.content
     assert app.errors == []
 
 
@@ -1134,3 +1142,25 @@ def test_cli_server_log_stays_clean(tmp_path: Path) -> None:
         _, err = proc.communicate(timeout=20)
     assert "Traceback" not in err and "Warning:" not in err and "Task exception" not in err, err
     assert "ignored a malformed GuiUpdateMessage" in err  # one line, no traceback
+
+
+def test_method_notes_for_promp(connect: Any) -> None:
+    """With ProMP the hyperparameters were "applied" with no word that ProMP uses none of them,
+    and a switch to the transport task turned the method into MiKMP silently."""
+    from app.session import METHODS
+
+    if "ProMP" not in METHODS:
+        pytest.skip("movement_primitives (ProMP) is not installed")
+    c, app = connect()
+    c.set_gui("Method", "ProMP")
+    assert wait_until(lambda: app.session.method == "ProMP", 30) and app.wait_idle(30)
+    c.set_gui("kh", "35")
+    assert wait_until(lambda: app.session.params.kh == (35.0,), 30) and app.wait_idle(30)
+    assert wait_until(lambda: "ProMP uses none of them" in app.status.content, 10)
+    c.set_gui("Task", "transport")
+    assert wait_until(lambda: app.session.task.name == "transport", 90) and app.wait_idle(90)
+    assert app.session.method == "MiKMP"
+    assert "ProMP takes time input and vector outputs only: this task runs MiKMP" in (
+        app.status.content
+    )
+    assert app.errors == []
