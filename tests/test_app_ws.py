@@ -1149,8 +1149,7 @@ def test_method_notes_for_promp(connect: Any) -> None:
     and a switch to the transport task turned the method into MiKMP silently."""
     from app.session import METHODS
 
-    if "ProMP" not in METHODS:
-        pytest.skip("movement_primitives (ProMP) is not installed")
+    assert "ProMP" in METHODS  # (the test extra installs movement_primitives)
     c, app = connect()
     c.set_gui("Method", "ProMP")
     assert wait_until(lambda: app.session.method == "ProMP", 30) and app.wait_idle(30)
