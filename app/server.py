@@ -992,6 +992,7 @@ class TabApp:
     def _apply_params_from_gui(self) -> None:
         s = self._session()
         keeps = ", ".join(f"{label} = {exact:g}" for _, label, exact, _, _ in self._param_fields)
+        keeps += f", local models = {s.params.n_models}"
         try:
             action = self._params_in_gui(s)
         except ValueError as exc:

@@ -306,7 +306,11 @@ def prepare_upload(
     names the problem (a file over ``max_bytes`` too). The text is small whatever the file's
     size (at most ``app.tasks.MAX_UPLOAD_SAMPLES`` samples), so sessions holding uploads stay
     loadable."""
-    d = datasets.load_demos(bytes(content), filename=filename or "upload", max_bytes=max_bytes)
+    try:
+        d = datasets.load_demos(bytes(content), filename=filename or "upload", max_bytes=max_bytes)
+    except ValueError as exc:  # (the page has no format= argument to pass)
+        msg = str(exc).replace(" or pass format=", "").replace("; pass format= (one of", " (use")
+        raise ValueError(msg) from None
     prepared, note = T.prepare_writing_demos(d)
     return datasets.dump_demos(prepared, "json").decode(), note
 
@@ -793,8 +797,8 @@ def safe_name(name: str) -> str:
         n = n[:-5]
     if not n or ".." in n or "/" in n or "\\" in n or not _SAFE.fullmatch(n):
         raise ValueError(
-            f"invalid session name {brief(name)}: use letters, digits, '.', '_', '-' or spaces "
-            "(no '..' or '/')"
+            f"invalid session name {brief(name)}: at most 80 characters, starting with a letter "
+            "or digit, of ASCII letters, digits, '.', '_', '-' and spaces (no '..' or '/')"
         )
     return n + ".json"
 
@@ -1027,8 +1031,15 @@ def parse_session(data: bytes | str) -> dict[str, Any]:
         raise ValueError("session file has no actions")
     for i, a in enumerate(acts):
         _check_action(i, a)
-    if acts[0]["type"] != "task" or acts[0]["task"] != task:
+    if acts[0]["type"] != "task":
         raise ValueError("the first action of a session must open its task")
+    if acts[0]["task"] != task:
+        first = acts[0]["task"]
+        why = "an unknown task" if first not in T.TASKS else "another task"
+        raise ValueError(
+            f"the first action opens {why}, {brief(first)}, but the session file is of the "
+            f"{task} task"
+        )
     _check_final(doc.get("final"))
     return doc
 

@@ -225,8 +225,8 @@ def test_obstacle_guidance_adds_the_papers_two_points() -> None:
 
 def test_safe_names() -> None:
     assert safe_name("my run 1") == "my run 1.json"
-    for bad in ("../x", "a/b", "..", "", "a\\b", ".hidden", "x" * 200):
-        with pytest.raises(ValueError):
+    for bad in ("../x", "a/b", "..", "", "a\\b", ".hidden", "x" * 200, "名前"):
+        with pytest.raises(ValueError, match=r"at most 80 characters.*ASCII letters"):
             safe_name(bad)
 
 
@@ -253,6 +253,15 @@ def _doc(writing: Session) -> dict:
         (lambda d: {**d, "task": "juggling"}, "unknown task"),
         (lambda d: {**d, "actions": [*d["actions"], {"type": "warp", "t": 1.0}]}, "unknown action"),
         (lambda d: {**d, "actions": []}, "no actions"),
+        (
+            lambda d: {**d, "actions": [{**d["actions"][0], "task": "nope"}, *d["actions"][1:]]},
+            "the first action opens an unknown task, 'nope', but the session file is of the "
+            "writing task",
+        ),
+        (
+            lambda d: {**d, "actions": [{**d["actions"][0], "task": "obstacle"}]},
+            "opens another task, 'obstacle'",
+        ),
     ],
 )
 def test_bad_session_files_are_rejected(writing: Session, mutate, message: str) -> None:

@@ -150,7 +150,7 @@ def test_out_of_range_hyperparameter_gives_a_message(connect: Any) -> None:
     # panel says why it is not applied and which value the model keeps
     assert app.g_kh[0].value == "-5.0"
     assert "out of range [1e-06, 1e+06]" in app.g_params_msg.content
-    assert "keeps kh = 20" in app.g_params_msg.content
+    assert "keeps kh = 20, lambda = 1, local models = 4" in app.g_params_msg.content
     c.set_gui("kh", "25")  # a valid value: applied, the message goes
     assert wait_until(lambda: app.session.params.kh[0] == 25.0, 20)
     assert app.wait_idle(20) and app.g_params_msg.content == ""
@@ -165,6 +165,8 @@ def test_out_of_range_hyperparameter_gives_a_message(connect: Any) -> None:
         ("pickle.npy", b"\x80\x04\x95garbage-pickle", "upload rejected"),
         # refused before it is parsed (a large CSV kept the tab busy for most of a minute)
         ("huge.csv", b"HUGE", "limited to 16 MB"),
+        # (it suggested passing format=, an argument of the library the page has not)
+        ("demos.txt", b"demo,t,x,y\n0,0,0,0\n0,1,1,1\n", "use a .csv, .npy, .npz or .json name"),
     ],
 )
 def test_bad_demo_uploads_give_a_message(
@@ -192,6 +194,7 @@ def test_bad_demo_uploads_give_a_message(
     )
     assert app.session.task.label == before[0] and len(app.session.log) == before[2]
     assert_allclose(app.session.pred["main"].mean, before[1], atol=0)
+    assert not any("format=" in n for n in c.notifications(i0))
 
 
 def test_a_good_upload_switches_the_letter(connect: Any) -> None:
