@@ -14,8 +14,8 @@ demos.outputs)``.
 
 from __future__ import annotations
 
-from ._demos import Demos, validate_demos
-from .files import FORMATS, MAX_BYTES, dump_demos, load_demos, save_demos
+from ._demos import MAX_DEMOS, Demos, validate_demos
+from .files import FORMATS, MAX_BYTES, MAX_CSV_COLUMNS, dump_demos, load_demos, save_demos
 from .lasa import lasa, lasa_names
 from .synthetic import figure_eight, letter, letters
 from .transport import LEFT_BASE, RIGHT_BASE, TransportDemos, transport
@@ -24,6 +24,8 @@ __all__ = [
     "FORMATS",
     "LEFT_BASE",
     "MAX_BYTES",
+    "MAX_CSV_COLUMNS",
+    "MAX_DEMOS",
     "RIGHT_BASE",
     "Demos",
     "TransportDemos",

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TypeAlias
+from typing import Any, TypeAlias
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
+
+#: Most demonstrations a file may hold and a generator may make.
+MAX_DEMOS = 10_000
 
 #: Seed argument accepted by every generator (scikit-learn convention): an int seeds a fresh
 #: ``numpy.random.default_rng``, a ``Generator`` is used as is, ``None`` draws fresh entropy.
@@ -31,14 +34,23 @@ def as_demo_array(a: ArrayLike, what: str, index: int) -> FloatArray:
     """Return one demonstration's inputs or outputs as a fresh float64 ``(T, n_features)`` array.
 
     A 1-D array is one feature (``(T,)`` -> ``(T, 1)``). Raises ``ValueError`` for non-numeric
-    data, NaN/inf, a wrong number of axes or fewer than 2 samples.
+    data (booleans included: ``True`` is not the number 1 in a demonstration), NaN/inf, a wrong
+    number of axes or fewer than 2 samples.
     """
-    raw = np.asarray(a)
-    if raw.dtype.kind not in "biuf":
+    try:
+        raw = np.asarray(a)
+    except (TypeError, ValueError, OverflowError) as exc:  # e.g. ragged nested lists
+        raise ValueError(
+            f"{what} of demo {index} is not a rectangular array of numbers ({exc})"
+        ) from None
+    if raw.dtype.kind == "b":
+        raise ValueError(f"{what} of demo {index} must be real numbers, got booleans")
+    if raw.dtype.kind not in "iuf":
         raise ValueError(
             f"{what} of demo {index} must be real numbers, got an array of dtype {raw.dtype}"
         )
-    arr = np.array(raw, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge longdouble becomes inf: refused
+        arr = np.array(raw, dtype=np.float64)
     if arr.ndim == 1:
         arr = arr.reshape(-1, 1)
     if arr.ndim != 2:
@@ -59,6 +71,23 @@ def as_demo_array(a: ArrayLike, what: str, index: int) -> FloatArray:
     return arr
 
 
+def _demo_list(value: Any, what: str) -> list[Any]:
+    """``value`` as a list of per-demonstration arrays: a list, tuple or other sequence, or an
+    array whose first axis runs over the demonstrations (``(H, T, F)``)."""
+    if isinstance(value, np.ndarray):
+        if value.ndim == 0:
+            raise ValueError(
+                f"{what} must be a sequence of arrays (one per demonstration), got a 0-d array"
+            )
+        return list(value)
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        raise ValueError(
+            f"{what} must be a sequence of arrays (one per demonstration, e.g. a list), "
+            f"got {type(value).__name__}"
+        )
+    return list(value)
+
+
 def validate_demos(
     inputs: Sequence[ArrayLike], outputs: Sequence[ArrayLike]
 ) -> tuple[list[FloatArray], list[FloatArray]]:
@@ -72,13 +101,13 @@ def validate_demos(
     Raises
     ------
     ValueError
-        No demonstrations, differing numbers of input and output demos, NaN/inf, a demo shorter
+        ``inputs`` or ``outputs`` not a sequence (``None``, a generator), no demonstrations,
+        differing numbers of input and output demos, NaN/inf, a demo shorter
         than 2 samples, inputs and outputs of one demo with different lengths, or input/output
         dimensions that differ across demos.
     """
-    if isinstance(inputs, np.ndarray) or isinstance(outputs, np.ndarray):
-        # a 3-D array (H, T, F) is accepted as H demos of equal length
-        inputs, outputs = list(inputs), list(outputs)
+    # a 3-D array (H, T, F) is accepted as H demos of equal length
+    inputs, outputs = _demo_list(inputs, "inputs"), _demo_list(outputs, "outputs")
     if len(inputs) == 0:
         raise ValueError("no demonstrations: need at least one")
     if len(inputs) != len(outputs):
@@ -110,6 +139,18 @@ def validate_demos(
 
 
 def _check_names(names: Sequence[str], dim: int, what: str) -> tuple[str, ...]:
+    """Column names or units: a sequence of ``dim`` strings, or empty."""
+    if (
+        isinstance(names, (str, bytes))
+        or not isinstance(names, (Sequence, np.ndarray))
+        or (isinstance(names, np.ndarray) and names.ndim != 1)
+    ):
+        raise ValueError(
+            f"{what} must be a sequence of strings (e.g. a tuple), got {type(names).__name__}"
+        )
+    for n in names:
+        if not isinstance(n, str):
+            raise ValueError(f"{what} must hold strings, got an entry of type {type(n).__name__}")
     out = tuple(str(n) for n in names)
     if out and len(out) != dim:
         raise ValueError(f"{what} has {len(out)} entries but the data have {dim} columns")

@@ -45,9 +45,16 @@ JSON
 
 For CSV, NPY and NPZ without an ``input_dim`` array the number of input columns comes from the
 ``input_dim`` argument, 1 (time) by default. Arrays are read with ``allow_pickle=False``; input is
-capped at ``max_bytes`` (64 MiB by default, the decompressed size for NPZ). NaN and inf are errors
-in every format, and metadata text must be valid Unicode (no lone surrogates). Every problem
-raises ``ValueError`` with a message that starts with the file's name and names the problem.
+capped at ``max_bytes`` (64 MiB by default, the decompressed size for NPZ), and so is the float64
+data a file loads to (at most ``max_bytes // 8`` values: an ``int8`` array takes 8 times more as
+float64). A file holds at most :data:`~ikmp.datasets.MAX_DEMOS` demonstrations (an NPZ archive at
+most that many ``demo_*`` arrays plus the metadata arrays) and a CSV file at most
+:data:`MAX_CSV_COLUMNS` data columns. These caps are checked before the data are allocated: from
+the NPY headers, while the CSV rows are read, and on the parsed JSON document (``json.loads``
+itself still builds Python objects several times the size of the text). NaN and inf are errors
+in every format, and metadata text must be valid Unicode (code points up to U+10FFFF, no
+surrogates). Every problem raises ``ValueError`` with a message that starts with the file's name
+and names the problem.
 """
 
 from __future__ import annotations
@@ -62,19 +69,28 @@ import re
 import stat
 import tempfile
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
 
-from ._demos import Demos, FloatArray
+from ._demos import MAX_DEMOS, Demos, FloatArray
 
-__all__ = ["FORMATS", "MAX_BYTES", "dump_demos", "load_demos", "save_demos"]
+__all__ = ["FORMATS", "MAX_BYTES", "MAX_CSV_COLUMNS", "dump_demos", "load_demos", "save_demos"]
 
 #: Supported file formats.
 FORMATS = ("csv", "npy", "npz", "json")
-#: Default cap on the size of a file (bytes); for NPZ it also caps the decompressed size.
+#: Default cap on the size of a file (bytes); for NPZ it also caps the decompressed size, and
+#: in every format the float64 data loaded (at most ``max_bytes // 8`` values).
 MAX_BYTES = 64 * 2**20
+#: Most data columns (``I + D``) of a CSV file: the csv module makes one string per cell.
+MAX_CSV_COLUMNS = 100_000
+#: Values of a CSV demonstration gathered before they are stored as one float64 array.
+_CSV_CHUNK = 2**14
+#: Bytes of an NPZ member read for its NPY header (numpy refuses longer headers).
+_NPY_HEAD = 2**16
+#: Bytes of an NPZ member's data read at a time.
+_READ_CHUNK = 2**20
 
 _DESCRIBE = {
     "npy": "an NPY array",
@@ -86,8 +102,18 @@ _DESCRIBE = {
 _ARTICLE = {"csv": "a CSV", "npy": "an NPY", "npz": "an NPZ", "json": "a JSON"}
 _META_STRINGS = ("input_names", "output_names", "input_units", "output_units")
 _JSON_KEYS = {"inputs", "outputs", "name", "description", *_META_STRINGS}
+#: The arrays an NPZ archive may hold besides demo_0, demo_1, ...
+_NPZ_META = ("input_dim", "name", "description", *_META_STRINGS)
+#: ZIP signature of the end of central directory record.
+_ZIP_END = b"PK\x05\x06"
+#: ZIP signatures of the ZIP64 end of central directory record and of its locator.
+_ZIP64_END, _ZIP64_LOCATOR = b"PK\x06\x06", b"PK\x06\x07"
+#: ZIP signature of a central directory entry.
+_ZIP_ENTRY = b"PK\x01\x02"
 #: A CSV data cell: a plain decimal literal in ASCII digits (no underscores, hex, NaN or inf).
 _DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+#: CSV data cells joined by commas, each a plain decimal literal with spaces and tabs around.
+_DECIMALS = re.compile(rf"[ \t]*{_DECIMAL.pattern}[ \t]*(?:,[ \t]*{_DECIMAL.pattern}[ \t]*)*")
 _NONFINITE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 #: Compression methods that zipfile can read (others raise NotImplementedError).
 _ZIP_METHODS = {
@@ -309,19 +335,101 @@ def _csv_cell(cell: str, label: str, lineno: int, name: str) -> float:
     )
 
 
+def _too_many_demos(label: str, n: int | None) -> ValueError:
+    held = f"{n} demonstrations" if n is not None else f"more than {MAX_DEMOS} demonstrations"
+    return ValueError(f"{label}: the file holds {held}; the limit is MAX_DEMOS={MAX_DEMOS}")
+
+
+def _too_many_values(label: str, n: int | None, max_bytes: int) -> ValueError:
+    held = f"{n} values" if n is not None else f"more than {max_bytes // 8} values"
+    return ValueError(
+        f"{label}: the file holds {held}; as float64 they would exceed max_bytes={max_bytes} "
+        f"(at most {max_bytes // 8} values)"
+    )
+
+
+#: A line of text with its line end (``\n``, ``\r\n`` or ``\r``, as ``io.StringIO`` splits).
+_LINE = re.compile(r"[^\r\n]*(?:\r\n|\r|\n)|[^\r\n]+\Z")
+
+
+class _CsvDemo:
+    """The rows of one CSV demonstration, gathered into float64 arrays of about
+    :data:`_CSV_CHUNK` values (a list of Python floats takes several times more memory)."""
+
+    __slots__ = ("buf", "chunks", "width")
+
+    def __init__(self, width: int) -> None:
+        self.width = width
+        self.chunks: list[FloatArray] = []
+        self.buf: list[float] = []
+
+    def add(self, row: list[float]) -> None:
+        self.buf.extend(row)
+        if len(self.buf) >= _CSV_CHUNK:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self.buf:
+            self.chunks.append(np.array(self.buf, dtype=np.float64).reshape(-1, self.width))
+            self.buf = []
+
+    def array(self) -> FloatArray:
+        self._flush()
+        return self.chunks[0] if len(self.chunks) == 1 else np.concatenate(self.chunks)
+
+
+def _csv_row(cells: list[str], names: list[str], label: str, lineno: int) -> list[float]:
+    """The values of one CSV row's data cells (see :func:`_csv_cell`): one regular-expression
+    match for the whole row, then ``float``; a row that fails is read cell by cell for the
+    message."""
+    if _DECIMALS.fullmatch(",".join(cells)):
+        try:  # a quoted cell holding a comma matches but is no number: the slow path says so
+            values = [float(c) for c in cells]
+        except ValueError:
+            pass
+        else:
+            if all(map(math.isfinite, values)):
+                return values
+    return [_csv_cell(cell, label, lineno, name) for name, cell in zip(names, cells, strict=True)]
+
+
 def _parse_csv(
-    data: bytes, label: str, input_dim: int | None
+    data: bytes, label: str, input_dim: int | None, max_bytes: int
 ) -> tuple[list[FloatArray], list[FloatArray], dict[str, Any]]:
+    """Parse a CSV file; the demonstration and value caps apply while reading, and the rows are
+    read one at a time (no copy of the whole text beyond its decoded string)."""
     text = _text(data, label, "CSV")
     header: list[str] | None = None
-    order: list[str] = []
-    rows: dict[str, list[list[float]]] = {}
+    joints: list[FloatArray] = []
+    current: _CsvDemo | None = None
+    seen: set[str] = set()
     last: str | None = None
-    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    n_values = 0
+    max_values = max_bytes // 8
+    commas = 0  # in the lines of the row being read: more cells than columns allowed is an error
+
+    def lines() -> Iterator[str]:
+        nonlocal commas
+        for lineno, match in enumerate(_LINE.finditer(text), start=1):
+            line = match.group()
+            commas += line.count(",")
+            if commas > MAX_CSV_COLUMNS:
+                raise ValueError(
+                    f"{label}: line {lineno}: the row has more than {MAX_CSV_COLUMNS + 1} cells; "
+                    f"the limit is MAX_CSV_COLUMNS={MAX_CSV_COLUMNS} data columns"
+                )
+            yield line
+
+    reader = csv.reader(lines(), strict=True)
     try:
         for row in reader:
+            commas = 0
             lineno = reader.line_num  # physical line where this row ends
-            if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
+            if (
+                not row
+                or (not row[0].strip() and all(not c.strip() for c in row))
+                or row[0].lstrip().startswith("#")
+            ):
                 continue
             if header is None:
                 header = [c.strip() for c in row]
@@ -343,26 +451,29 @@ def _parse_csv(
                 )
             key = row[0].strip()
             if key != last:
-                if key in rows:
+                if key in seen:
                     raise ValueError(
                         f"{label}: line {lineno}: the rows of demo {key!r} are not contiguous"
                     )
-                rows[key] = []
-                order.append(key)
+                if len(seen) >= MAX_DEMOS:
+                    raise _too_many_demos(label, None)
+                if current is not None:
+                    joints.append(current.array())
+                current = _CsvDemo(len(header) - 1)
+                seen.add(key)
                 last = key
-            rows[key].append(
-                [
-                    _csv_cell(cell, label, lineno, name)
-                    for name, cell in zip(header[1:], row[1:], strict=True)
-                ]
-            )
+            n_values += len(header) - 1
+            if n_values > max_values:
+                raise _too_many_values(label, None, max_bytes)
+            assert current is not None
+            current.add(_csv_row(row[1:], header[1:], label, lineno))
     except csv.Error as exc:
         raise ValueError(f"{label}: malformed CSV ({exc})") from None
     if header is None:
         raise ValueError(f"{label}: the CSV file is empty (no header, no data)")
-    if not order:
+    if current is None:
         raise ValueError(f"{label}: the CSV file has a header but no data rows")
-    joints = [np.array(rows[k], dtype=np.float64) for k in order]
+    joints.append(current.array())
     i_dim = 1 if input_dim is None else input_dim
     ins, outs = _split(joints, i_dim, label)
     names = header[1:]
@@ -373,17 +484,21 @@ def _parse_csv(
     return ins, outs, meta
 
 
-def _npy_array(data: bytes, label: str, what: str) -> np.ndarray:
-    """Read one NPY array from bytes, rejecting pickles and headers that promise more data than
-    the file holds."""
+def _npy_header(
+    data: bytes, label: str, what: str, size: int | None = None
+) -> tuple[tuple[int, ...], np.dtype[Any], bool, int]:
+    """The shape, dtype, Fortran order and data offset an NPY header declares, refusing pickles,
+    structured dtypes and headers that promise more data than the ``size`` bytes of the array
+    hold (default ``len(data)``; ``data`` may be a prefix holding the header). Nothing is
+    allocated for the array: the caps on a file's content are checked from the header."""
     f = io.BytesIO(data)
     fmt = np.lib.format
     try:
         version = fmt.read_magic(f)
         if version == (1, 0):
-            shape, _, dtype = fmt.read_array_header_1_0(f)
+            shape, fortran, dtype = fmt.read_array_header_1_0(f)
         elif version == (2, 0):
-            shape, _, dtype = fmt.read_array_header_2_0(f)
+            shape, fortran, dtype = fmt.read_array_header_2_0(f)
         else:
             raise ValueError(f"unsupported NPY format version {version}")
     except Exception as exc:  # numpy's header parser on untrusted bytes: any failure is "invalid"
@@ -399,22 +514,34 @@ def _npy_array(data: bytes, label: str, what: str) -> np.ndarray:
             f"{label}: {what} has dtype {dtype} with zero-size items ({count} of them)"
         )
     declared = count * dtype.itemsize
-    if declared > len(data) - f.tell():
+    follow = (len(data) if size is None else size) - f.tell()
+    if declared > follow:
         raise ValueError(
             f"{label}: {what} is truncated: its header declares shape {shape} "
-            f"({declared} bytes) but only {len(data) - f.tell()} bytes follow"
+            f"({declared} bytes) but only {follow} bytes follow"
         )
-    f.seek(0)
+    return tuple(int(n) for n in shape), dtype, bool(fortran), f.tell()
+
+
+def _npy_load(data: bytes, label: str, what: str) -> np.ndarray:
+    """Load an NPY array whose header :func:`_npy_header` accepted."""
     try:
-        return np.asarray(np.load(f, allow_pickle=False))
-    except Exception as exc:  # as above (ValueError, EOFError, MemoryError, ...)
+        return np.asarray(np.load(io.BytesIO(data), allow_pickle=False))
+    except Exception as exc:  # as in _npy_header (ValueError, EOFError, MemoryError, ...)
         raise ValueError(f"{label}: {what} is not a valid NPY array ({_brief(exc)})") from None
 
 
 def _parse_npy(
-    data: bytes, label: str, input_dim: int | None
+    data: bytes, label: str, input_dim: int | None, max_bytes: int
 ) -> tuple[list[FloatArray], list[FloatArray], dict[str, Any]]:
-    arr = _numeric(_npy_array(data, label, "the file"), "the array", label)
+    shape, _, _, _ = _npy_header(data, label, "the file")
+    count = math.prod(shape)
+    if count:  # an empty array is reported as such once loaded (it takes no memory)
+        if len(shape) == 3 and shape[0] > MAX_DEMOS:
+            raise _too_many_demos(label, shape[0])
+        if count > max_bytes // 8:  # e.g. int8: float64 takes 8 times the file's bytes
+            raise _too_many_values(label, count, max_bytes)
+    arr = _numeric(_npy_load(data, label, "the file"), "the array", label)
     if arr.ndim == 2:
         joints = [arr]
     elif arr.ndim == 3:
@@ -430,9 +557,107 @@ def _parse_npy(
     return ins, outs, {}
 
 
+def _zip_has_more_entries(data: bytes, limit: int) -> bool:
+    """Whether ``zipfile`` would read more than ``limit`` central-directory entries from
+    ``data``: the directory is found the way ``zipfile`` finds it and its entries are counted
+    without building ``zipfile``'s objects for them. False when there is no readable directory
+    (``zipfile`` then reports the problem)."""
+    n = len(data)
+    if n >= 22 and data[n - 22 : n - 18] == _ZIP_END and data[n - 2 :] == b"\x00\x00":
+        end = n - 22
+    else:
+        end = data.rfind(_ZIP_END, max(n - 2**16 - 22, 0))
+        if end < 0 or end + 22 > n:
+            return False
+    size = int.from_bytes(data[end + 12 : end + 16], "little")
+    start = end - size
+    locator = end - 20
+    if locator >= 0 and data[locator : locator + 4] == _ZIP64_LOCATOR:
+        record = locator - 56
+        if record >= 0 and data[record : record + 4] == _ZIP64_END:
+            size = int.from_bytes(data[record + 40 : record + 48], "little")
+            start = record - size
+    if start < 0 or size // 46 <= limit:  # an entry takes at least 46 bytes
+        return False
+    stop, pos, count = min(start + size, n), start, 0
+    while pos + 46 <= stop and data[pos : pos + 4] == _ZIP_ENTRY and count <= limit:
+        count += 1
+        lengths = (int.from_bytes(data[pos + k : pos + k + 2], "little") for k in (28, 30, 32))
+        pos += 46 + sum(lengths)
+    return count > limit
+
+
+def _npz_array(
+    zf: zipfile.ZipFile,
+    info: zipfile.ZipInfo,
+    label: str,
+    what: str,
+    check: Callable[[tuple[int, ...], np.dtype[Any]], None] | None = None,
+) -> np.ndarray:
+    """Read one NPY member of an archive: its header first (checked, and by ``check``), then its
+    data straight into the array, a chunk at a time (no copy of the member's bytes is held).
+    The rest of the member is read too, so that its CRC is checked."""
+    try:
+        with zf.open(info) as fh:
+            head = fh.read(min(info.file_size, _NPY_HEAD))
+            shape, dtype, fortran, offset = _npy_header(head, label, what, info.file_size)
+            if check is not None:
+                check(shape, dtype)
+            flat = np.empty(math.prod(shape), dtype=dtype)
+            if flat.nbytes:
+                buf = flat.view(np.uint8)
+                part = head[offset : offset + buf.size]
+                buf[: len(part)] = np.frombuffer(part, dtype=np.uint8)
+                pos = len(part)
+                while pos < buf.size:
+                    chunk = fh.read(min(_READ_CHUNK, buf.size - pos))
+                    if not chunk:
+                        raise ValueError(f"{label}: {what} is truncated")
+                    buf[pos : pos + len(chunk)] = np.frombuffer(chunk, dtype=np.uint8)
+                    pos += len(chunk)
+            while fh.read(_READ_CHUNK):  # to the end: zipfile checks the CRC there
+                pass
+    except ValueError as exc:
+        if str(exc).startswith(f"{label}: "):
+            raise
+        raise ValueError(f"{label}: cannot read {info.filename!r} ({_brief(exc)})") from None
+    except Exception as exc:  # BadZipFile (bad CRC), zlib.error, LZMAError, OSError (bz2)...
+        raise ValueError(f"{label}: cannot read {info.filename!r} ({_brief(exc)})") from None
+    try:
+        return flat.reshape(shape[::-1]).T if fortran else flat.reshape(shape)
+    except ValueError as exc:  # e.g. a dimension beyond what numpy allows
+        raise ValueError(f"{label}: {what} is not a valid NPY array ({_brief(exc)})") from None
+
+
+def _meta_checked(value: np.ndarray, key: str, label: str) -> np.ndarray:
+    """A NumPy string array whose code points are all Unicode scalar values: ``str()`` of one
+    beyond U+10FFFF raises SystemError, and a surrogate cannot be written back as UTF-8."""
+    if value.size:
+        codes = np.ascontiguousarray(value).reshape(-1).view(value.dtype.str[0] + "u4")
+        beyond = codes > 0x10FFFF
+        if np.any(beyond):
+            raise ValueError(
+                f"{label}: {key} is not valid Unicode text (code point "
+                f"{int(codes[beyond][0]):#x} is beyond U+10FFFF)"
+            )
+        if np.any((codes >= 0xD800) & (codes <= 0xDFFF)):
+            raise ValueError(
+                f"{label}: {key} is not valid Unicode text (it contains a lone surrogate)"
+            )
+    return value
+
+
 def _parse_npz(
     data: bytes, label: str, input_dim: int | None, max_bytes: int
 ) -> tuple[list[FloatArray], list[FloatArray], dict[str, Any]]:
+    """Parse an NPZ archive: the member count, the demonstration and value caps and the lengths
+    of the metadata arrays are checked before the arrays are loaded (from the NPY headers)."""
+    limit = MAX_DEMOS + len(_NPZ_META)
+    if _zip_has_more_entries(data, limit):
+        raise ValueError(
+            f"{label}: the NPZ archive has more than {limit} members; the limit is "
+            f"MAX_DEMOS={MAX_DEMOS} demo arrays and {len(_NPZ_META)} metadata arrays"
+        )
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
         infos = zf.infolist()
@@ -462,16 +687,10 @@ def _parse_npz(
             f"{label}: the archive decompresses to {total} bytes; the limit is "
             f"max_bytes={max_bytes}"
         )
-    demos: dict[int, FloatArray] = {}
-    meta: dict[str, Any] = {}
-    file_dim: int | None = None
+    demos: dict[int, zipfile.ZipInfo] = {}
+    metas: dict[str, zipfile.ZipInfo] = {}
     for info in infos:
         key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
-        try:
-            with zf.open(info) as fh:
-                raw = fh.read(max_bytes + 1)
-        except Exception as exc:  # BadZipFile (bad CRC), zlib.error, LZMAError, OSError (bz2)...
-            raise ValueError(f"{label}: cannot read {info.filename!r} ({_brief(exc)})") from None
         digits = key[5:]
         # ASCII digits only (str.isdigit accepts superscripts, which int() refuses) and a
         # length int() takes; no leading zeros (demo_01 is not demo_1).
@@ -482,30 +701,18 @@ def _parse_npz(
             and digits.isdigit()
             and str(int(digits)) == digits
         ):
-            demos[int(digits)] = _numeric(_npy_array(raw, label, key), key, label)
-        elif key == "input_dim":
-            value = _npy_array(raw, label, key)
-            if value.shape != () or value.dtype.kind not in "iu":
-                raise ValueError(f"{label}: input_dim must be an integer scalar, got {value!r}")
-            file_dim = int(value)
-        elif key in ("name", "description"):
-            value = _npy_array(raw, label, key)
-            if value.shape != () or value.dtype.kind != "U":
-                raise ValueError(f"{label}: {key} must be a string scalar")
-            meta[key] = _meta_text(str(value), key, label)
-        elif key in _META_STRINGS:
-            value = _npy_array(raw, label, key)
-            if value.ndim != 1 or (value.size and value.dtype.kind != "U"):
-                raise ValueError(f"{label}: {key} must be a 1-D array of strings")
-            meta[key] = tuple(_meta_text(str(v), key, label) for v in value)
+            demos[int(digits)] = info
+        elif key in _NPZ_META:
+            metas[key] = info
         else:
             raise ValueError(
                 f"{label}: unexpected array {key!r} in the NPZ archive; expected demo_0, "
-                f"demo_1, ... and optional input_dim, name, description, "
-                f"{', '.join(_META_STRINGS)}"
+                f"demo_1, ... and optional {', '.join(_NPZ_META)}"
             )
     if not demos:
         raise ValueError(f"{label}: the NPZ archive has no demo_0, demo_1, ... arrays")
+    if len(demos) > MAX_DEMOS:
+        raise _too_many_demos(label, len(demos))
     if sorted(demos) != list(range(len(demos))):
         # The first index not present: at most len(demos) (not a range the file's numbers size).
         missing = next(h for h in range(len(demos) + 1) if h not in demos)
@@ -513,16 +720,64 @@ def _parse_npz(
             f"{label}: demonstrations must be numbered demo_0 ... demo_{len(demos) - 1} without "
             f"gaps; missing demo_{missing}"
         )
-    joints = [demos[h] for h in range(len(demos))]
-    for h, j in enumerate(joints):
-        if j.ndim != 2:
-            raise ValueError(f"{label}: demo_{h} has shape {j.shape}; expected (T, I + D)")
+    joints: list[FloatArray] = []
+    n_values = 0
+    for h in range(len(demos)):
+        key = f"demo_{h}"
+
+        def check_demo(shape: tuple[int, ...], dtype: np.dtype[Any], key: str = key) -> None:
+            nonlocal n_values
+            if len(shape) != 2:
+                raise ValueError(f"{label}: {key} has shape {shape}; expected (T, I + D)")
+            n_values += math.prod(shape)
+            if n_values > max_bytes // 8:  # e.g. int8: float64 takes 8 times the bytes
+                raise _too_many_values(label, n_values, max_bytes)
+
+        joints.append(_numeric(_npz_array(zf, demos[h], label, key, check_demo), key, label))
+    file_dim: int | None = None
+    if "input_dim" in metas:
+
+        def check_dim(shape: tuple[int, ...], dtype: np.dtype[Any]) -> None:
+            if shape != () or dtype.kind not in "iu":
+                raise ValueError(
+                    f"{label}: input_dim must be an integer scalar, got an array of shape "
+                    f"{shape} and dtype {dtype}"
+                )
+
+        file_dim = int(_npz_array(zf, metas["input_dim"], label, "input_dim", check_dim))
     if file_dim is not None and input_dim is not None and file_dim != input_dim:
         raise ValueError(
             f"{label}: the archive says input_dim={file_dim} but input_dim={input_dim} was passed"
         )
     i_dim = file_dim if file_dim is not None else (1 if input_dim is None else input_dim)
     ins, outs = _split(joints, i_dim, label)
+    meta: dict[str, Any] = {}
+    for key in ("name", "description"):
+        if key in metas:
+
+            def check_text(shape: tuple[int, ...], dtype: np.dtype[Any], key: str = key) -> None:
+                if shape != () or dtype.kind != "U":
+                    raise ValueError(f"{label}: {key} must be a string scalar")
+
+            value = _npz_array(zf, metas[key], label, key, check_text)
+            meta[key] = _meta_text(str(_meta_checked(value, key, label)), key, label)
+    dims = {"input": ins[0].shape[1], "output": outs[0].shape[1]}
+    for key in _META_STRINGS:
+        if key in metas:
+            dim = dims[key.split("_")[0]]
+
+            def check_names(
+                shape: tuple[int, ...], dtype: np.dtype[Any], key: str = key, dim: int = dim
+            ) -> None:
+                if len(shape) != 1 or (shape[0] and dtype.kind != "U"):
+                    raise ValueError(f"{label}: {key} must be a 1-D array of strings")
+                if shape[0] not in (0, dim):  # before a string is built for each entry
+                    raise ValueError(
+                        f"{label}: {key} has {shape[0]} entries but the data have {dim} columns"
+                    )
+
+            value = _meta_checked(_npz_array(zf, metas[key], label, key, check_names), key, label)
+            meta[key] = tuple(_meta_text(str(v), key, label) for v in value)
     return ins, outs, meta
 
 
@@ -598,9 +853,19 @@ def _json_demo(demo: Any, where: str, label: str) -> FloatArray:
     return arr
 
 
+def _json_values(demo: Any) -> int:
+    """The number of values a JSON demonstration holds if it is rectangular (samples times the
+    length of sample 0); :func:`_json_demo` refuses it otherwise."""
+    if not isinstance(demo, list) or not demo:
+        return 0
+    return len(demo) * (len(demo[0]) if isinstance(demo[0], list) else 1)
+
+
 def _parse_json(
-    data: bytes, label: str, input_dim: int | None
+    data: bytes, label: str, input_dim: int | None, max_bytes: int
 ) -> tuple[list[Any], list[Any], dict[str, Any]]:
+    """Parse a JSON document. ``json.loads`` builds Python objects that take several times the
+    file's size; the demonstration and value caps apply to them before the arrays are built."""
     text = _text(data, label, "JSON")
     repeated: list[str] = []
 
@@ -638,6 +903,13 @@ def _parse_json(
             raise ValueError(f"{label}: the JSON object has no {key!r} list")
         if not isinstance(doc[key], list):
             raise ValueError(f"{label}: {key!r} must be a list of demonstrations")
+    n_values = 0
+    for key in ("inputs", "outputs"):
+        if len(doc[key]) > MAX_DEMOS:
+            raise _too_many_demos(label, len(doc[key]))
+        n_values += sum(_json_values(demo) for demo in doc[key])
+    if n_values > max_bytes // 8:
+        raise _too_many_values(label, n_values, max_bytes)
     arrays: dict[str, list[FloatArray]] = {"inputs": [], "outputs": []}
     for key in ("inputs", "outputs"):
         for h, demo in enumerate(doc[key]):
@@ -695,7 +967,8 @@ def load_demos(
     name : str, optional
         Name of the returned :class:`Demos` (default: the file's metadata, or its name).
     max_bytes : int
-        Size cap of the file (and of the decompressed NPZ content).
+        Size cap of the file (and of the decompressed NPZ content), and of the float64 data it
+        loads to (at most ``max_bytes // 8`` values).
 
     Returns
     -------
@@ -705,7 +978,8 @@ def load_demos(
     Raises
     ------
     ValueError
-        Too large, empty, malformed, content not matching the format, NaN/inf, a demonstration
+        Too large (the file, its data as float64, more than ``MAX_DEMOS`` demonstrations),
+        empty, malformed, content not matching the format, NaN/inf, a demonstration
         shorter than 2 samples, dimensions that differ across demonstrations, a wrong number of
         columns, or an ``input_dim`` that leaves no output column. The message starts with the
         file's name.
@@ -721,13 +995,13 @@ def load_demos(
     ins: Sequence[Any]
     outs: Sequence[Any]
     if fmt == "csv":
-        ins, outs, meta = _parse_csv(data, label, i_dim)
+        ins, outs, meta = _parse_csv(data, label, i_dim, int(max_bytes))
     elif fmt == "npy":
-        ins, outs, meta = _parse_npy(data, label, i_dim)
+        ins, outs, meta = _parse_npy(data, label, i_dim, int(max_bytes))
     elif fmt == "npz":
         ins, outs, meta = _parse_npz(data, label, i_dim, int(max_bytes))
     else:
-        ins, outs, meta = _parse_json(data, label, i_dim)
+        ins, outs, meta = _parse_json(data, label, i_dim, int(max_bytes))
     if name is not None:
         meta["name"] = str(name)
     elif "name" not in meta:

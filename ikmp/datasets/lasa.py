@@ -83,7 +83,8 @@ def lasa(name: str, n_demos: int = 7, subsample: int = 5) -> Demos:
         How many of the shape's 7 demonstrations to return (the first ``n_demos``).
     subsample : int
         Keep every ``subsample``-th sample; the last sample (the common end point at the origin)
-        is always kept. 5 gives 201 samples per demonstration.
+        is always kept. 5 gives 201 samples per demonstration; a ``subsample`` at least the
+        demonstration's length keeps its first and last samples only.
 
     Returns
     -------
@@ -113,7 +114,9 @@ def lasa(name: str, n_demos: int = 7, subsample: int = 5) -> Demos:
     for demo in data.demos[:n_demos]:
         pos = np.asarray(demo.pos, dtype=np.float64).T  # (1000, 2)
         t = np.asarray(demo.t, dtype=np.float64).reshape(-1)
-        idx = np.unique(np.concatenate([np.arange(0, len(t), int(subsample)), [len(t) - 1]]))
+        # a step beyond the length is clamped: np.arange with a step beyond int64 returns floats
+        step = min(int(subsample), max(len(t), 1))
+        idx = np.unique(np.concatenate([np.arange(0, len(t), step), [len(t) - 1]]))
         inputs.append((t[idx] - t[0]).reshape(-1, 1))
         outputs.append(pos[idx])
     return Demos(

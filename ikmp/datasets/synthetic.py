@@ -11,19 +11,31 @@ warp, and perturbed by small smooth noise. Everything is seeded by ``random_stat
 from __future__ import annotations
 
 import itertools
+import math
+import numbers
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 
-from ._demos import Demos, FloatArray, RandomState, check_random_state
+from ._demos import MAX_DEMOS, Demos, FloatArray, RandomState, check_random_state
 
 __all__ = ["figure_eight", "letter", "letters"]
 
 #: Samples of the dense template curves (uniform in arc length).
 _DENSE = 2000
+#: Most samples per demonstration (``n_samples``, the nominal length): the smoothing filters
+#: widen with the demonstration, so their cost grows with the square of ``n_samples``.
+MAX_SAMPLES = 10_000
+#: Most samples in one call, ``n_demos * n_samples`` (nominal lengths).
+MAX_TOTAL_SAMPLES = 1_000_000
+#: Longest nominal ``duration`` in seconds.
+MAX_DURATION = 1e6
+#: Largest ``variation`` multiplier (1 is the nominal human-like variation).
+MAX_VARIATION = 100.0
 
 
 @dataclass(frozen=True)
@@ -303,23 +315,64 @@ def _letter_template(name: str) -> FloatArray:
     return template
 
 
-def _check_count(value: int, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+def _check_count(value: Any, name: str, minimum: int, maximum: int) -> int:
+    """``value`` as an int in ``[minimum, maximum]``; booleans, floats and strings are refused."""
+    if (
+        isinstance(value, (bool, np.bool_))
+        or not isinstance(value, (int, np.integer))
+        or value < minimum
+    ):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value > maximum:
+        raise ValueError(f"{name} must be at most {maximum}, got {value!r}")
     return int(value)
 
 
-def _check_positive(value: float, name: str) -> float:
-    v = float(value)
-    if not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+def _check_sizes(n_demos: Any, n_samples: Any) -> tuple[int, int]:
+    """``n_demos`` and ``n_samples`` checked against :data:`MAX_DEMOS`, :data:`MAX_SAMPLES` and
+    :data:`MAX_TOTAL_SAMPLES`."""
+    h = _check_count(n_demos, "n_demos", 1, MAX_DEMOS)
+    t = _check_count(n_samples, "n_samples", 2, MAX_SAMPLES)
+    if h * t > MAX_TOTAL_SAMPLES:
+        raise ValueError(
+            f"n_demos * n_samples must be at most {MAX_TOTAL_SAMPLES}, got {h} * {t} = {h * t}"
+        )
+    return h, t
+
+
+def _real(value: Any, name: str, what: str) -> float:
+    """``value`` as a finite float: a real number (Python or NumPy, or a 0-d real array);
+    ``None``, booleans, strings, complex numbers and sequences are refused rather than converted
+    (``"2"`` and ``True`` are not numbers here)."""
+    real = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+    if isinstance(value, np.ndarray):
+        real = value.ndim == 0 and value.dtype.kind in "iuf"
+    if not real:
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):  # e.g. an int beyond the float range
+        raise ValueError(f"{name} must be {what}, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
     return v
 
 
-def _check_variation(value: float) -> float:
-    v = float(value)
-    if not np.isfinite(v) or v < 0:
+def _check_positive(value: Any, name: str, maximum: float = math.inf) -> float:
+    v = _real(value, name, "a finite number > 0")
+    if v <= 0:
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    if v > maximum:
+        raise ValueError(f"{name} must be at most {maximum:g}, got {value!r}")
+    return v
+
+
+def _check_variation(value: Any) -> float:
+    v = _real(value, "variation", "a finite number >= 0")
+    if v < 0:
         raise ValueError(f"variation must be a finite number >= 0, got {value!r}")
+    if v > MAX_VARIATION:
+        raise ValueError(f"variation must be at most {MAX_VARIATION:g}, got {value!r}")
     return v
 
 
@@ -340,16 +393,19 @@ def letter(
     name : str
         One of :func:`letters` (case-insensitive), e.g. ``"A"``, ``"G"``, ``"S"``, ``"8"``.
     n_demos : int
-        Number of demonstrations ``H``.
+        Number of demonstrations ``H``, at most :data:`MAX_DEMOS`.
     n_samples : int
-        Samples per demonstration ``T`` (the nominal length when ``vary_length``).
+        Samples per demonstration ``T`` (the nominal length when ``vary_length``), at most
+        :data:`MAX_SAMPLES`; ``n_demos * n_samples`` is at most :data:`MAX_TOTAL_SAMPLES`.
     random_state : int, numpy.random.Generator or None
         Seed: the same seed gives the same demonstrations.
     duration : float
-        Nominal duration in seconds; time runs from 0 to ``duration``.
+        Nominal duration in seconds (at most :data:`MAX_DURATION`); time runs from 0 to
+        ``duration``.
     variation : float
         Multiplier of all human-like variation (timing warp, amplitude, rotation, offset, shape
-        change, noise); 0 gives ``n_demos`` identical copies of the template.
+        change, noise), at most :data:`MAX_VARIATION`; 0 gives ``n_demos`` identical copies of
+        the template.
     vary_length : bool
         When True every demonstration has its own duration (about +-10 %) sampled at the same
         rate, so the lengths ``T_h`` differ.
@@ -360,13 +416,18 @@ def letter(
         ``inputs``: ``(T_h, 1)`` time in seconds from 0; ``outputs``: ``(T_h, 2)`` pen position
         ``(x, y)`` in normalised letter units: the template letter fills about ``[-1, 1]^2``
         (the letter is 2 units tall).
+
+    Raises
+    ------
+    ValueError
+        An unknown letter, or an argument of the wrong type or out of range (the message names
+        it).
     """
     key = str(name).upper()
     if key not in _STROKES:
         raise ValueError(f"unknown letter {name!r}; available: {', '.join(letters())}")
-    n_demos = _check_count(n_demos, "n_demos", 1)
-    n_samples = _check_count(n_samples, "n_samples", 2)
-    duration = _check_positive(duration, "duration")
+    n_demos, n_samples = _check_sizes(n_demos, n_samples)
+    duration = _check_positive(duration, "duration", MAX_DURATION)
     var = _LETTER_VARIATION.scaled(_check_variation(variation))
     rng = check_random_state(random_state)
     times, pos = _human_demos(
@@ -387,6 +448,9 @@ def letter(
 # --------------------------------------------------------------------------------------------
 # 3-D figure eight (obstacle task)
 # --------------------------------------------------------------------------------------------
+
+#: Largest ``width`` or ``height`` of the figure eight in metres.
+MAX_EXTENT = 1e3
 
 _EIGHT_VARIATION = _Variation(
     time_warp=0.12,
@@ -431,7 +495,9 @@ def figure_eight(
     World frame of a Panda whose base is at the origin (x forward, z up). The figure lies in a
     plane facing the robot: its width runs along ``y``, its height along the plane's "up" axis,
     which is tilted from vertical by ``tilt`` degrees so that the top leans towards the robot.
-    The defaults keep every point within 0.7 m of the base and at least 0.3 m above the floor.
+    With the defaults the nominal figure (``variation=0``) lies within 0.7 m of the base and at
+    least 0.3 m above the floor; the demonstrations vary around it (amplitude, rotation, offset,
+    noise), so a few of their points can fall slightly outside these bounds.
 
     Parameters
     ----------
@@ -442,7 +508,8 @@ def figure_eight(
     center : (3,) floats
         Centre (the crossing point) in metres.
     width, height : float
-        Extent of the '∞' in metres (along ``y`` and along the plane's up axis).
+        Extent of the '∞' in metres (along ``y`` and along the plane's up axis), at most
+        :data:`MAX_EXTENT`.
     tilt : float
         Tilt of the plane from vertical, degrees.
 
@@ -451,18 +518,24 @@ def figure_eight(
     Demos
         ``inputs``: ``(T_h, 1)`` time in seconds; ``outputs``: ``(T_h, 3)`` positions ``(x, y, z)``
         in metres in the world frame.
+
+    Raises
+    ------
+    ValueError
+        An argument of the wrong type or out of range (the message names it).
     """
-    n_demos = _check_count(n_demos, "n_demos", 1)
-    n_samples = _check_count(n_samples, "n_samples", 2)
-    duration = _check_positive(duration, "duration")
-    width = _check_positive(width, "width")
-    height = _check_positive(height, "height")
-    c = np.asarray(center, dtype=np.float64)
-    if c.shape != (3,) or not np.all(np.isfinite(c)):
+    n_demos, n_samples = _check_sizes(n_demos, n_samples)
+    duration = _check_positive(duration, "duration", MAX_DURATION)
+    width = _check_positive(width, "width", MAX_EXTENT)
+    height = _check_positive(height, "height", MAX_EXTENT)
+    try:
+        c = np.asarray(center)
+    except (TypeError, ValueError):  # e.g. ragged
+        c = np.asarray(np.nan)
+    if c.shape != (3,) or c.dtype.kind not in "iuf" or not np.all(np.isfinite(c)):
         raise ValueError(f"center must be 3 finite numbers (metres), got {center!r}")
-    alpha = np.deg2rad(float(tilt))
-    if not np.isfinite(alpha):
-        raise ValueError(f"tilt must be finite, got {tilt!r}")
+    c = c.astype(np.float64)
+    alpha = np.deg2rad(_real(tilt, "tilt", "a finite number (degrees)"))
     var = _EIGHT_VARIATION.scaled(_check_variation(variation))
     rng = check_random_state(random_state)
     template = np.asarray(_eight_template()) * np.array([width / 2.0, height / 0.5 / 2.0])

@@ -32,7 +32,13 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
 from ._demos import Demos, FloatArray, RandomState, check_random_state
-from .synthetic import _check_count, _check_positive, _check_variation, _smooth_noise
+from .synthetic import (
+    MAX_DURATION,
+    _check_positive,
+    _check_sizes,
+    _check_variation,
+    _smooth_noise,
+)
 
 __all__ = ["LEFT_BASE", "RIGHT_BASE", "TransportDemos", "transport"]
 
@@ -196,34 +202,40 @@ def transport(
     Parameters
     ----------
     n_demos : int
-        Number of demonstrations (5 in the paper).
+        Number of demonstrations (5 in the paper), at most ``MAX_DEMOS``.
     n_samples : int
-        Samples per demonstration (all demonstrations have the same length).
+        Samples per demonstration (all demonstrations have the same length), at most
+        ``MAX_SAMPLES``; ``n_demos * n_samples`` is at most ``MAX_TOTAL_SAMPLES`` (see
+        :mod:`ikmp.datasets.synthetic`).
     random_state : int, numpy.random.Generator or None
         Seed: the same seed gives the same demonstrations.
     duration : float
-        Duration of a demonstration in seconds (time runs from 0 to ``duration``).
+        Duration of a demonstration in seconds (time runs from 0 to ``duration``), at most
+        ``MAX_DURATION``.
     variation : float
         Multiplier of the human-like variation: event timing (+-1.5 % of the duration), left/right
         timing lag, basket pick/place positions (~1 cm), grasp positions along the rim (~1 cm) and
         tilt (~3 deg), start poses, carry arc and basket pitch/yaw, smooth noise (~1.5 mm,
-        ~0.5 deg). 0 gives identical demonstrations.
+        ~0.5 deg). 0 gives identical demonstrations; at most ``MAX_VARIATION``.
     sign_flips : bool
         When True (default) the quaternions are stored the way recording software often delivers
         them, with arbitrary signs (``q`` and ``-q`` are the same orientation): every arm has at
         least one demonstration stored entirely as ``-q`` and, when ``n_demos >= 3``, one
         demonstration whose sign switches partway through. Learners must handle this ambiguity
         (e.g. align hemispheres before averaging); the left arm's *inputs* carry the right arm's
-        flips too. When False every sequence is continuous and starts with ``w >= 0``.
+        flips too. When False every sequence is continuous and every quaternion lies in the
+        hemisphere of the arm's nominal grasp orientation (a positive dot product with the
+        quaternion of ``top["pick"][arm]``, whose ``w > 0``), so all demonstrations agree in sign.
+        ``w`` itself is not kept >= 0: at the start the gripper points straight down, where ``w``
+        is close to 0, and it starts with either sign.
 
     Returns
     -------
     TransportDemos
         Every hand position is within 0.75 m of its arm's base and at least 0.1 m above the floor.
     """
-    n_demos = _check_count(n_demos, "n_demos", 1)
-    n_samples = _check_count(n_samples, "n_samples", 2)
-    duration = _check_positive(duration, "duration")
+    n_demos, n_samples = _check_sizes(n_demos, n_samples)
+    duration = _check_positive(duration, "duration", MAX_DURATION)
     v = _check_variation(variation)
     rng = check_random_state(random_state)
     start, baskets = _task_poses()
