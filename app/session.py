@@ -89,14 +89,21 @@ class TrackModel:
         self.track = track
         self.method = method
         ref = track.ref
-        #: Vector outputs are learned about the reference's average output, not the origin:
-        #: eq. (1)'s regularisation pulls the adapted mean towards 0 by an amount that grows
-        #: with the outputs' distance from it (demos uploaded far from the origin came out off
-        #: their own reference). Pose tracks keep their chart's outputs.
+        #: Outputs are learned about the reference's average output, not the origin: eq. (1)'s
+        #: regularisation pulls the adapted mean towards 0 by an amount that grows with the
+        #: outputs' distance from it (demos uploaded far from the origin came out off their own
+        #: reference; a left hand whose input, the right hand, was moved off the demonstrations
+        #: fell towards the world origin). For a pose track only its position is moved: ``offset``
+        #: is over its poses ``[p; q]``, ``_t_offset`` over its chart's outputs ``[p; v]``.
         self.offset: FloatArray | float = 0.0
+        self._t_offset: FloatArray | float = 0.0
         if not track.is_pose:
-            self.offset = np.asarray(ref.mu.mean(axis=0), dtype=np.float64)
-            ref = ikmp.ReferenceTrajectory(ref.s, ref.mu - self.offset, ref.sigma)
+            self.offset = self._t_offset = np.asarray(ref.mu.mean(axis=0), dtype=np.float64)
+        else:
+            c = np.asarray(ref.mu[:, :3].mean(axis=0), dtype=np.float64)
+            self._t_offset = np.concatenate([c, np.zeros(ref.output_dim - 3)])
+            self.offset = np.concatenate([c, np.zeros(4)])
+        ref = ikmp.ReferenceTrajectory(ref.s, ref.mu - self._t_offset, ref.sigma)
         base: Any
         if method == "ProMP":
             if track.is_pose or not track.time_input:
@@ -163,7 +170,7 @@ class TrackModel:
 
     def _out(self, mean: FloatArray) -> FloatArray:
         if self.track.is_pose:
-            return np.asarray(self.model.chart.from_tangent(mean), dtype=np.float64)
+            return np.asarray(self.model.chart.from_tangent(mean + self._t_offset))
         return mean + self.offset
 
     def predict(self, S: FloatArray) -> tuple[FloatArray, FloatArray]:

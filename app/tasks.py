@@ -494,7 +494,7 @@ class ObstacleTask(Task):
 #: Hyperparameters (right arm, left arm). The paper's (kh 0.0015 / 0.04, lambda 10 / 0.1) assume
 #: its own units: with time in seconds and poses in metres and radians they over-smooth (the right
 #: hand misses its own reference by 0.23 m and 54 degrees, and the hands come within 0.18 m
-#: while carrying a 0.30 m basket). With these the hands stay at least 0.296 m apart for both
+#: while carrying a 0.30 m basket). With these the hands stay at least 0.295 m apart for both
 #: baskets (Session("transport") on ikmp.datasets.transport, top and bottom basket).
 TRANSPORT_KH = (1.0, 10.0)
 TRANSPORT_LAMBDA = (1.0, 1.0)

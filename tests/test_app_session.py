@@ -1042,3 +1042,21 @@ def test_obstacle_check_follows_the_drawn_segments() -> None:
         A, B = adapted[:-1], adapted[1:]
         u = np.clip(np.einsum("ij,ij->i", c - A, B - A) / np.einsum("ij,ij->i", B - A, B - A), 0, 1)
         assert np.min(np.linalg.norm(A + u[:, None] * (B - A) - c, axis=1)) > r
+
+
+def test_pose_tracks_are_learned_about_their_average_position() -> None:
+    """Pose tracks were learned about the world origin: with the right hand moved 0.3 m up (off
+    the demonstrated inputs of the left arm) eq. (1) pulled the left hand towards the origin,
+    up to 0.58 m below the right hand, its lowest point under its own unperturbed path."""
+    s = Session("transport")
+    L0 = s.pred["left"].mean[:, :3].copy()
+    s.apply({"type": "perturb", "delta": [0.0, 0.0, 0.3]})
+    R = s.pred["right"].mean[:, :3] + s.perturbation
+    L = s.pred["left"].mean[:, :3]
+    assert np.max(R[:, 2] - L[:, 2]) < 0.45
+    assert L[:, 2].min() > L0[:, 2].min() - 0.05
+    q = s.pred["left"].mean[:, 3:]
+    assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    s.apply({"type": "perturb", "delta": [0.0, 0.0, 0.0]})
+    R = s.pred["right"].mean[:, :3]
+    assert np.linalg.norm(R - s.pred["left"].mean[:, :3], axis=1).min() > 0.29  # the basket
