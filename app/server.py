@@ -959,6 +959,20 @@ class TabApp:
                 raise ValueError(f"upload rejected: {type(exc).__name__}: {exc}") from None
             self._note(note, "fitting the reference to your demonstrations")
             s.apply({"type": "task", "task": "writing", "demos": text})
+            # lambda for the demos' size (their units): a recorded change, so that a replay,
+            # also of a session saved before, repeats what was computed
+            lam = float(getattr(s.task, "sized_lambda", 1.0))
+            sized = abs(lam - s.params.lam[0]) > 1e-3 * s.params.lam[0]
+            if sized:
+                self._note(note, "sizing lambda to your demonstrations")
+                s.apply(
+                    {
+                        "type": "params",
+                        "kh": list(s.params.kh),
+                        "lam": [lam],
+                        "n_models": s.params.n_models,
+                    }
+                )
         finally:
             if note is not None:
                 note.remove()
@@ -966,6 +980,8 @@ class TabApp:
         text = s.task.describe()
         if extra and extra not in text:
             text += f"; {extra}"
+        if sized:
+            text += f"; lambda = {lam:.3g} for their size (1 for a letter's)"
         self.info(f"Uploaded demonstrations: {text}")
 
     def _act(self, action: dict[str, Any]) -> None:

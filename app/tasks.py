@@ -335,6 +335,23 @@ def _writing_kh(duration: float) -> float:
     return 20.0 * _duration_scale(duration)
 
 
+@cache
+def _letter_half() -> float:
+    """Half the larger side of the default letter's bounding box (its output units)."""
+    allp = np.concatenate(_letter_demos(DEFAULT_LETTER).outputs)
+    return float(np.max(np.ptp(allp, axis=0))) / 2.0
+
+
+def _writing_lambda(half: float) -> float:
+    """The default lambda for demonstrations of half-size ``half`` (their output units): 1 for
+    a letter's size, scaled like the covariances it multiplies (``lambda Sigma`` against the
+    unit-free kernel): demos recorded in mm, 1000 times larger, need a lambda a million times
+    smaller to adapt alike. Held inside :data:`LAM_RANGE`."""
+    if not half > 0:
+        return 1.0
+    return float(np.clip((_letter_half() / half) ** 2, LAM_RANGE[0], LAM_RANGE[1]))
+
+
 def _writing_kh_range(duration: float) -> tuple[float, float]:
     # KH_RANGE for the 2 s letters, scaled like the default: kh has units 1 / time^2, so demos
     # timed in ms or us need kh a million or a million million times smaller.
@@ -373,6 +390,9 @@ class WritingTask(Task):
         self.tracks = {"main": Track("main", ref, ("x", "y"), True, None, list(demos.outputs), ins)}
         self._kh_range = _writing_kh_range(self.t_end)
         self.defaults = Params((_writing_kh(self.t_end),), (1.0,), 4)
+        #: lambda for these demos' size (:func:`_writing_lambda`): 1 for a letter's; the page
+        #: applies it, as a recorded change, after an upload.
+        self.sized_lambda = _writing_lambda(half)
         self.title = f"Writing: {self.label} ({demos.n_demos} demos, N = {self.n_points})"
         if note:
             self.title += f"; {note}"

@@ -1166,3 +1166,34 @@ def test_method_notes_for_promp(connect: Any) -> None:
         app.status.content
     )
     assert app.errors == []
+
+
+def test_uploads_in_other_units_adapt_alike(connect: Any) -> None:
+    """Demos recorded 100 times larger (mm, say) adapted 13 times more weakly relative to the
+    letter: lambda = 1 multiplies covariances in the data's units. An upload now sets lambda for
+    the demos' size, as a recorded change (a replay repeats it)."""
+    import io
+
+    from ikmp import datasets
+
+    d = datasets.letter("S", n_demos=4, random_state=4)
+    rel = []
+    for scale in (1.0, 100.0):
+        c, app = connect()
+        pairs = zip(d.inputs, d.outputs, strict=True)
+        arr = np.stack([np.hstack([s, y * scale + 5 * scale]) for s, y in pairs])
+        buf = io.BytesIO()
+        np.save(buf, arr)
+        c.upload("Upload demos (CSV/NPY/JSON)", "mine.npy", buf.getvalue())
+        assert wait_until(lambda a=app: a.session.task.label == "upload", 30)
+        assert app.wait_idle(30)
+        s = app.session
+        assert s.log[-1]["type"] == "params" and "for their size" in app.status.content
+        ref, mean = s.task.tracks["main"].ref.mu, s.pred["main"].mean
+        rel.append(np.median(np.linalg.norm(mean - ref, axis=1)) / np.max(np.ptp(ref, axis=0)))
+        assert app.errors == []
+        from app.session import compare_final, parse_session, replay_actions
+
+        doc = parse_session(json.dumps(s.to_json()))
+        assert compare_final(doc, replay_actions(doc)) == 0.0
+    assert_allclose(rel[1], rel[0], rtol=1e-3)
