@@ -1056,25 +1056,25 @@ def test_npy_demonstrations_are_capped_before_loading() -> None:
 @pytest.mark.parametrize("fmt", ["npy", "npz"])
 def test_float64_size_is_capped_before_loading(fmt: str) -> None:
     # int8 values take 8 times more as float64 (and Demos copies them); the cap is
-    # max_bytes // 8 values, here 2**17
+    # max_bytes // 2 values (the most a text file can hold), here 2**19
     max_bytes = 2**20
     save = (lambda a: _npy(a)) if fmt == "npy" else (lambda a: _npz(demo_0=a))
     at_cap = ds.load_demos(
-        save(np.ones((2**16, 2), np.int8)), filename=f"a.{fmt}", max_bytes=max_bytes
+        save(np.ones((2**18, 2), np.int8)), filename=f"a.{fmt}", max_bytes=max_bytes
     )
-    assert at_cap.lengths == (2**16,)
-    over = save(np.ones((2**16 + 1, 2), np.int8))
+    assert at_cap.lengths == (2**18,)
+    over = save(np.ones((2**18 + 1, 2), np.int8))
     msg, peak = _rejected(lambda: ds.load_demos(over, filename=f"a.{fmt}", max_bytes=max_bytes))
     assert msg == (
-        f"a.{fmt}: the file holds 131074 values; as float64 they would exceed "
-        f"max_bytes=1048576 (at most 131072 values)"
+        f"a.{fmt}: the file holds 524290 values; the limit is max_bytes // 2 = 524288 values "
+        f"(max_bytes=1048576)"
     )
     assert peak < 2 * len(over) + 2**16  # the data are not converted (nor, for NPZ, even read)
 
 
 def test_npz_values_are_capped_over_all_demonstrations() -> None:
-    data = _npz(demo_0=np.ones((2**15, 2), np.int8), demo_1=np.ones((2**15 + 1, 2), np.int8))
-    with pytest.raises(ValueError, match=r"^a.npz: the file holds 131074 values; as float64"):
+    data = _npz(demo_0=np.ones((2**17, 2), np.int8), demo_1=np.ones((2**17 + 1, 2), np.int8))
+    with pytest.raises(ValueError, match=r"^a.npz: the file holds 524290 values; the limit"):
         ds.load_demos(data, filename="a.npz", max_bytes=2**20)
 
 
@@ -1085,7 +1085,7 @@ def test_npz_big_member_is_not_read_when_refused() -> None:
     )
     assert len(data) < 2**15
     msg, peak = _rejected(lambda: ds.load_demos(data, filename="a.npz", max_bytes=2**22))
-    assert msg.startswith("a.npz: the file holds 4194176 values; as float64")
+    assert msg.startswith("a.npz: the file holds 4194176 values; the limit is max_bytes // 2")
     assert peak < 2**20
 
 
@@ -1153,15 +1153,12 @@ def test_csv_caps_apply_while_parsing() -> None:
     with pytest.raises(ValueError, match=r"^a.csv: the file holds more than 10000 demonstrations"):
         ds.load_demos(_csv_demos(ds.MAX_DEMOS + 1, 2), filename="a.csv")
     assert ds.load_demos(_csv_demos(ds.MAX_DEMOS, 2), filename="a.csv").n_demos == ds.MAX_DEMOS
-    small = _csv_demos(2, 128)  # 512 values, the cap for max_bytes=4096
-    assert len(small) < 4096
-    assert ds.load_demos(small, filename="a.csv", max_bytes=4096).lengths == (128, 128)
-    with pytest.raises(
-        ValueError,
-        match=r"^a.csv: the file holds more than 512 values; as float64 they would exceed "
-        r"max_bytes=4096 \(at most 512 values\)$",
-    ):
-        ds.load_demos(_csv_demos(2, 129), filename="a.csv", max_bytes=4096)
+    # The value cap (max_bytes // 2) is the most a text file of max_bytes holds: it refuses
+    # none (it refused valid files far below max_bytes at max_bytes // 8).
+    rows = "".join(f"0,{i},1\n" for i in range(3000))  # 6000 values in fewer than 32 kB
+    small = ("demo,t,x\n" + rows).encode()
+    assert len(small) < 2**15 and 6000 > 2**15 // 8
+    assert ds.load_demos(small, filename="a.csv", max_bytes=2**15).lengths == (3000,)
 
 
 def test_csv_rows_are_not_kept_as_python_floats() -> None:
@@ -1224,9 +1221,11 @@ def test_json_caps_apply_before_arrays_are_built() -> None:
     outs = [[[0, 0]] * 128] * 2  # 128 + 256 values per demo
     data = json.dumps({"inputs": ins, "outputs": outs}).encode()
     assert len(data) < 768 * 8
-    assert ds.load_demos(data, filename="a.json", max_bytes=768 * 8).lengths == (128, 128)
-    with pytest.raises(ValueError, match=r"^a.json: the file holds 768 values; as float64 they"):
-        ds.load_demos(data, filename="a.json", max_bytes=768 * 8 - 1)
+    assert ds.load_demos(data, filename="a.json", max_bytes=len(data)).lengths == (128, 128)
+    # a ragged demo is named as such (its values were once counted as samples x sample 0)
+    ragged = {"inputs": [[[0.0] * 3000] + [0] * 3000], "outputs": [[[1.0], [2.0]]]}
+    with pytest.raises(ValueError, match="not a rectangular array"):
+        ds.load_demos(json.dumps(ragged).encode(), filename="a.json")
 
 
 def test_bad_paths_and_arguments(tmp_path: Any) -> None:
@@ -1244,3 +1243,20 @@ def test_bad_paths_and_arguments(tmp_path: Any) -> None:
         ds.load_demos(12)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="unknown format"):
         ds.dump_demos(ds.letter("A", n_demos=1, n_samples=5), "xml")
+
+
+def test_csv_comment_lines_are_not_cells() -> None:
+    """A comment line's commas counted towards MAX_CSV_COLUMNS (the file was refused)."""
+    data = ("demo,t,x\n# " + "," * (ds.MAX_CSV_COLUMNS + 1) + "\n0,0,1\n0,1,2\n").encode()
+    assert ds.load_demos(data, filename="a.csv").lengths == (2,)
+
+
+def test_what_cannot_load_back_is_not_written() -> None:
+    """dump_demos wrote files that load_demos refuses (more than MAX_DEMOS demonstrations)."""
+    a = np.array([[0.0], [1.0]])
+    many = ds.Demos(inputs=[a] * (ds.MAX_DEMOS + 1), outputs=[a] * (ds.MAX_DEMOS + 1))
+    for fmt in ds.FORMATS:
+        with pytest.raises(ValueError, match="cannot be written: a file holds at most MAX_DEMOS"):
+            ds.dump_demos(many, fmt)
+    ok = ds.Demos(inputs=[a] * ds.MAX_DEMOS, outputs=[a] * ds.MAX_DEMOS)
+    assert ds.load_demos(ds.dump_demos(ok, "npz"), format="npz").n_demos == ds.MAX_DEMOS

@@ -45,9 +45,10 @@ JSON
 
 For CSV, NPY and NPZ without an ``input_dim`` array the number of input columns comes from the
 ``input_dim`` argument, 1 (time) by default. Arrays are read with ``allow_pickle=False``; input is
-capped at ``max_bytes`` (64 MiB by default, the decompressed size for NPZ), and so is the float64
-data a file loads to (at most ``max_bytes // 8`` values: an ``int8`` array takes 8 times more as
-float64). A file holds at most :data:`~ikmp.datasets.MAX_DEMOS` demonstrations (an NPZ archive at
+capped at ``max_bytes`` (64 MiB by default, the decompressed size for NPZ), and so is the
+data a file loads to (at most ``max_bytes // 2`` values, the most a text file of ``max_bytes``
+can hold, ``0,`` each: float64 data of at most 4 ``max_bytes``). A file holds at most
+:data:`~ikmp.datasets.MAX_DEMOS` demonstrations (an NPZ archive at
 most that many ``demo_*`` arrays plus the metadata arrays) and a CSV file at most
 :data:`MAX_CSV_COLUMNS` data columns. These caps are checked before the data are allocated: from
 the NPY headers, while the CSV rows are read, and on the parsed JSON document (``json.loads``
@@ -81,10 +82,13 @@ __all__ = ["FORMATS", "MAX_BYTES", "MAX_CSV_COLUMNS", "dump_demos", "load_demos"
 #: Supported file formats.
 FORMATS = ("csv", "npy", "npz", "json")
 #: Default cap on the size of a file (bytes); for NPZ it also caps the decompressed size, and
-#: in every format the float64 data loaded (at most ``max_bytes // 8`` values).
+#: in every format the data loaded (at most ``max_bytes // VALUE_BYTES`` values).
 MAX_BYTES = 64 * 2**20
 #: Most data columns (``I + D``) of a CSV file: the csv module makes one string per cell.
 MAX_CSV_COLUMNS = 100_000
+#: Fewest bytes a value takes in a file (``0,`` in CSV): a file of ``max_bytes`` loads at most
+#: ``max_bytes // VALUE_BYTES`` values, whatever its format.
+VALUE_BYTES = 2
 #: Values of a CSV demonstration gathered before they are stored as one float64 array.
 _CSV_CHUNK = 2**14
 #: Bytes of an NPZ member read for its NPY header (numpy refuses longer headers).
@@ -341,10 +345,11 @@ def _too_many_demos(label: str, n: int | None) -> ValueError:
 
 
 def _too_many_values(label: str, n: int | None, max_bytes: int) -> ValueError:
-    held = f"{n} values" if n is not None else f"more than {max_bytes // 8} values"
+    limit = max_bytes // VALUE_BYTES
+    held = f"{n} values" if n is not None else f"more than {limit} values"
     return ValueError(
-        f"{label}: the file holds {held}; as float64 they would exceed max_bytes={max_bytes} "
-        f"(at most {max_bytes // 8} values)"
+        f"{label}: the file holds {held}; the limit is max_bytes // {VALUE_BYTES} = {limit} "
+        f"values (max_bytes={max_bytes})"
     )
 
 
@@ -405,13 +410,16 @@ def _parse_csv(
     seen: set[str] = set()
     last: str | None = None
     n_values = 0
-    max_values = max_bytes // 8
+    max_values = max_bytes // VALUE_BYTES
     commas = 0  # in the lines of the row being read: more cells than columns allowed is an error
 
     def lines() -> Iterator[str]:
         nonlocal commas
         for lineno, match in enumerate(_LINE.finditer(text), start=1):
             line = match.group()
+            if commas == 0 and line.lstrip().startswith("#"):
+                yield line  # a comment row (skipped below): its commas are no cells
+                continue
             commas += line.count(",")
             if commas > MAX_CSV_COLUMNS:
                 raise ValueError(
@@ -539,7 +547,7 @@ def _parse_npy(
     if count:  # an empty array is reported as such once loaded (it takes no memory)
         if len(shape) == 3 and shape[0] > MAX_DEMOS:
             raise _too_many_demos(label, shape[0])
-        if count > max_bytes // 8:  # e.g. int8: float64 takes 8 times the file's bytes
+        if count > max_bytes // VALUE_BYTES:  # (int8 data hold more values than that)
             raise _too_many_values(label, count, max_bytes)
     arr = _numeric(_npy_load(data, label, "the file"), "the array", label)
     if arr.ndim == 2:
@@ -730,7 +738,7 @@ def _parse_npz(
             if len(shape) != 2:
                 raise ValueError(f"{label}: {key} has shape {shape}; expected (T, I + D)")
             n_values += math.prod(shape)
-            if n_values > max_bytes // 8:  # e.g. int8: float64 takes 8 times the bytes
+            if n_values > max_bytes // VALUE_BYTES:  # (int8 data hold more values than that)
                 raise _too_many_values(label, n_values, max_bytes)
 
         joints.append(_numeric(_npz_array(zf, demos[h], label, key, check_demo), key, label))
@@ -854,11 +862,11 @@ def _json_demo(demo: Any, where: str, label: str) -> FloatArray:
 
 
 def _json_values(demo: Any) -> int:
-    """The number of values a JSON demonstration holds if it is rectangular (samples times the
-    length of sample 0); :func:`_json_demo` refuses it otherwise."""
+    """The number of values a JSON demonstration holds (the numbers in its samples;
+    :func:`_json_demo` refuses a demonstration that is not rectangular)."""
     if not isinstance(demo, list) or not demo:
         return 0
-    return len(demo) * (len(demo[0]) if isinstance(demo[0], list) else 1)
+    return sum(len(r) if isinstance(r, list) else 1 for r in demo)
 
 
 def _parse_json(
@@ -908,7 +916,7 @@ def _parse_json(
         if len(doc[key]) > MAX_DEMOS:
             raise _too_many_demos(label, len(doc[key]))
         n_values += sum(_json_values(demo) for demo in doc[key])
-    if n_values > max_bytes // 8:
+    if n_values > max_bytes // VALUE_BYTES:
         raise _too_many_values(label, n_values, max_bytes)
     arrays: dict[str, list[FloatArray]] = {"inputs": [], "outputs": []}
     for key in ("inputs", "outputs"):
@@ -968,7 +976,7 @@ def load_demos(
         Name of the returned :class:`Demos` (default: the file's metadata, or its name).
     max_bytes : int
         Size cap of the file (and of the decompressed NPZ content), and of the float64 data it
-        loads to (at most ``max_bytes // 8`` values).
+        loads to (at most ``max_bytes // 2`` values).
 
     Returns
     -------
@@ -1026,6 +1034,18 @@ def dump_demos(demos: Demos, format: str) -> bytes:
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {format!r}; expected one of {', '.join(FORMATS)}")
     joints = demos.joint()
+    # What load_demos would refuse is not written (a file that does not load back).
+    if len(joints) > MAX_DEMOS:
+        raise ValueError(
+            f"{len(joints)} demonstrations cannot be written: a file holds at most "
+            f"MAX_DEMOS={MAX_DEMOS}"
+        )
+    n_values = sum(j.size for j in joints)
+    if n_values > MAX_BYTES // VALUE_BYTES:
+        raise ValueError(
+            f"{n_values} values cannot be written: load_demos takes at most max_bytes // "
+            f"{VALUE_BYTES} = {MAX_BYTES // VALUE_BYTES} (max_bytes={MAX_BYTES}, the default)"
+        )
     if fmt == "csv":
         buf = io.StringIO(newline="")
         writer = csv.writer(buf, lineterminator="\n")
