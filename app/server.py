@@ -46,6 +46,7 @@ from . import session as S
 from . import tasks as T
 from .scene import CAMERAS, WORKSPACE_MARGIN, SceneView
 from .session import (
+    MAX_PERTURB,
     METHODS,
     Session,
     apply_recorded,
@@ -86,14 +87,10 @@ PARAMS_DEBOUNCE_S = 0.5
 PARAMS_COMPLAIN_S = 1.5
 #: Commands that rebuild the models or the scene: posting one discards the drags not yet applied.
 REBUILDS = frozenset({"task", "letter", "method", "upload", "load", "replay", "html"})
-#: Commands after which the pickers (and, after a load or replay, the hyperparameter fields)
-#: show the session's values again: a pick refused or overtaken by another leaves none shown.
-#: Largest displacement (m) of the right hand by the perturbation gizmo (transport task).
-MAX_PERTURB = 0.3
-
 #: The letter picker's entry while the writing task runs on uploaded demos.
 UPLOADED_CHOICE = "(uploaded demos)"
-
+#: Commands after which the pickers (and, after a load or replay, the hyperparameter fields)
+#: show the session's values again: a pick refused or overtaken by another leaves none shown.
 PICKS = frozenset({"task", "letter", "method", "upload", "open", "load", "replay", "html"})
 #: A pick still waiting in the queue is replaced by a newer pick of the same group.
 COALESCE = {"task": "task", "letter": "task", "method": "method"}
@@ -1225,7 +1222,8 @@ class TabApp:
         wanted = pos - planned
         delta = np.clip(wanted, -MAX_PERTURB, MAX_PERTURB)
         if np.linalg.norm(delta) > MAX_PERTURB:
-            delta *= MAX_PERTURB / np.linalg.norm(delta)
+            # (just inside: the rescaled norm can round to 0.30000000000000004, refused)
+            delta *= MAX_PERTURB * (1.0 - 1e-12) / np.linalg.norm(delta)
         s.apply({"type": "perturb", "delta": delta.tolist()})
         end = phase == "end"
         self._after_model(full=end, fast=not end)

@@ -74,6 +74,8 @@ METHODS: tuple[str, ...] = ("KMP", "iKMP", "MiKMP", "MiKMP parallel") + (
     ("ProMP",) if _promp_available() else ()
 )
 DEFAULT_METHOD = "MiKMP"
+#: Largest displacement (m) of the transport's right hand by the perturbation.
+MAX_PERTURB = 0.3
 
 
 # ----------------------------------------------------------------------------- models
@@ -731,8 +733,8 @@ class Session:
         if self.task.name != "transport":
             raise ValueError("the hand perturbation is part of the transport task")
         delta = _floats(a.get("delta"), "perturbation delta", 3)
-        if np.linalg.norm(delta) > 0.3:
-            raise ValueError("perturbation larger than 0.3 m")
+        if np.linalg.norm(delta) > MAX_PERTURB:
+            raise ValueError(f"perturbation larger than {MAX_PERTURB:g} m")
         self.perturbation = delta
         return Change("perturb"), [{"type": "perturb", "delta": delta.tolist()}]
 

@@ -462,6 +462,12 @@ def test_transport_basket_and_hand_perturbation(connect: Any) -> None:
     assert app.wait_idle(30)
     assert "held 0.3 m from its planned pose at most (dragged 1.00 m)" in app.status.content
     assert app.errors == []
+    # diagonally: clipped per axis then rescaled, the norm rounded past 0.3 and was refused
+    diag = s.pred["right"].mean[frame, :3] + np.array([0.513, -0.665, -1.5])
+    c.drag("/perturb/right_hand", diag, owner, "start")
+    c.drag("/perturb/right_hand", diag, owner, "end")
+    assert wait_until(lambda: app.session.perturbation[1] < -0.1, 30) and app.wait_idle(30)
+    assert np.linalg.norm(app.session.perturbation) <= 0.3 and app.errors == []
 
 
 def test_export_replay_as_standalone_html(connect: Any) -> None:
