@@ -1448,7 +1448,7 @@ class TabApp:
         s: Session | None = None
         try:
             try:
-                s = session_from_first(acts[0])
+                s = session_from_first(acts[0], int(doc.get("version", 1)))
             except ValueError as exc:
                 raise ValueError(f"action 0 (task): {exc}") from None
             t_note = time.monotonic()
@@ -1514,7 +1514,7 @@ class TabApp:
         done = 0
         try:
             try:
-                s = session_from_first(acts[0])
+                s = session_from_first(acts[0], int(doc.get("version", 1)))
             except ValueError as exc:
                 raise ValueError(f"action 0 (task): {exc}") from None
             self._install(s, "Replaying", close_old=False, note=note)

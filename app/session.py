@@ -44,7 +44,9 @@ from . import tasks as T
 FloatArray = NDArray[np.float64]
 
 FORMAT = "ikmp-demo-session"
-VERSION = 1
+#: Session file format. 2: pose tracks are learned about their average position (files of
+#: version 1 replay as they were recorded, without; see :class:`TrackModel`).
+VERSION = 2
 #: Largest session file read or written (bytes).
 MAX_SESSION_BYTES = 32 * 2**20
 #: Largest JSON text of recorded demonstrations :meth:`Session.apply` reads: an upload the server
@@ -85,7 +87,15 @@ class TrackModel:
     ``predict`` returns outputs in the task's output space: (Q, D), or (Q, 7) poses.
     """
 
-    def __init__(self, track: T.Track, method: str, kh: float, lam: float, n_models: int) -> None:
+    def __init__(
+        self,
+        track: T.Track,
+        method: str,
+        kh: float,
+        lam: float,
+        n_models: int,
+        center_poses: bool = True,
+    ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; methods: {', '.join(METHODS)}")
         self.track = track
@@ -101,7 +111,7 @@ class TrackModel:
         self._t_offset: FloatArray | float = 0.0
         if not track.is_pose:
             self.offset = self._t_offset = np.asarray(ref.mu.mean(axis=0), dtype=np.float64)
-        else:
+        elif center_poses:  # (not for sessions of file version 1, which had none)
             c = np.asarray(ref.mu[:, :3].mean(axis=0), dtype=np.float64)
             self._t_offset = np.concatenate([c, np.zeros(ref.output_dim - 3)])
             self.offset = np.concatenate([c, np.zeros(4)])
@@ -344,7 +354,10 @@ class Session:
         opening: bool = True,
         demos: str | None = None,
         t: float | None = None,
+        version: int = VERSION,
     ) -> None:
+        #: File format version the session's models follow (and its saves record).
+        self.version = version
         self.t0 = time.monotonic()
         self.log: list[dict[str, Any]] = []
         self.method = DEFAULT_METHOD
@@ -383,7 +396,9 @@ class Session:
         models: dict[str, TrackModel] = {}
         try:
             for i, (name, tr) in enumerate(task.tracks.items()):
-                models[name] = TrackModel(tr, method, params.kh[i], params.lam[i], params.n_models)
+                models[name] = TrackModel(
+                    tr, method, params.kh[i], params.lam[i], params.n_models, self.version >= 2
+                )
             mids = {}
             for vid in sorted(vias):
                 v = vias[vid]
@@ -743,7 +758,7 @@ class Session:
         """The versioned session document (actions and the final trajectories)."""
         return {
             "format": FORMAT,
-            "version": VERSION,
+            "version": self.version,
             "saved_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "task": self.log[0]["task"] if self.log else self.task.name,  # where replay starts
             "final_task": self.task.name,
@@ -1053,15 +1068,16 @@ def parse_session(data: bytes | str) -> dict[str, Any]:
     return doc
 
 
-def session_from_first(first: dict[str, Any]) -> Session:
+def session_from_first(first: dict[str, Any], version: int = VERSION) -> Session:
     """The session a recording starts from: its first (task) action, without the opening (whose
-    steps the recording holds as actions of their own)."""
+    steps the recording holds as actions of their own); ``version``: the file's."""
     return Session(
         task=first["task"],
         letter=first.get("letter", T.DEFAULT_LETTER),
         opening=False,
         demos=first.get("demos"),
         t=first.get("t", 0.0),
+        version=version,
     )
 
 
@@ -1070,7 +1086,7 @@ def replay_actions(doc: dict[str, Any]) -> Session:
     failing action."""
     acts = doc["actions"]
     try:
-        s = session_from_first(acts[0])
+        s = session_from_first(acts[0], int(doc.get("version", VERSION)))
     except ValueError as exc:
         raise ValueError(f"action 0 (task): {exc}") from None
     for i, a in enumerate(acts[1:], start=1):

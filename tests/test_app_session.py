@@ -1060,3 +1060,21 @@ def test_pose_tracks_are_learned_about_their_average_position() -> None:
     s.apply({"type": "perturb", "delta": [0.0, 0.0, 0.0]})
     R = s.pred["right"].mean[:, :3]
     assert np.linalg.norm(R - s.pred["left"].mean[:, :3], axis=1).min() > 0.29  # the basket
+
+
+def test_sessions_of_file_version_1_replay_as_recorded() -> None:
+    """Version 2 learns pose tracks about their average position; a transport session saved in
+    version 1 (without) still replays exactly (it differed by up to 9.5 mm)."""
+    from app.session import VERSION
+
+    assert VERSION == 2
+    old = Session("transport", version=1)
+    old.apply({"type": "perturb", "delta": [0.0, 0.0, 0.3]})
+    doc = parse_session(json.dumps(old.to_json()))
+    assert doc["version"] == 1
+    replayed = replay_actions(doc)
+    assert replayed.version == 1 and compare_final(doc, replayed) == 0.0
+    new = Session("transport")
+    new.apply({"type": "perturb", "delta": [0.0, 0.0, 0.3]})
+    assert np.abs(new.pred["left"].mean - old.pred["left"].mean).max() > 1e-2
+    assert parse_session(json.dumps(new.to_json()))["version"] == 2
