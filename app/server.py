@@ -978,7 +978,7 @@ class TabApp:
         if extra and extra not in text:
             text += f"; {extra}"
         if sized:
-            text += f"; lambda = {lam:.3g} for their size (1 for a letter's)"
+            text += f"; lambda = {lam:.3g} for their size (1 for the size of the synthetic letters)"
         self.info(f"Uploaded demonstrations: {text}")
 
     def _act(self, action: dict[str, Any]) -> None:
@@ -1117,18 +1117,44 @@ class TabApp:
 
     # ------------------------------------------------------------------ via-points (worker)
     def _check_free(self, name: str, times: list[float], what: str = "") -> None:
-        """Refuse a new point of track ``name`` at any of ``times`` where a via-point is: eq. (5)
-        would make it replace that one (hidden, its gizmo dead)."""
+        """Refuse a new point of track ``name`` at any of ``times`` that eq. (5) would make
+        replace a via-point (hidden then, its gizmo dead) in the model or any local model."""
         s = self._session()
-        zeta = 0.5 * float(np.min(np.diff(s.task.tracks[name].ref.s[:, 0])))
         for t in times:
-            for vid, v in s.via.items():
-                if v.track == name and abs(float(v.s[0]) - t) < zeta:
-                    raise ValueError(
-                        (f"{what}: " if what else "")
-                        + f"via-point {vid} is already at t = {float(v.s[0]):g} s: drag it, or "
-                        "delete it first (a second one there would replace it, eq. 5)"
-                    )
+            vid = self._displaced(s, name, float(t))
+            if vid is None:
+                continue
+            at = float(s.via[vid].s[0])
+            head = f"{what}: its point at t = {t:.3g} s would replace" if what else "replaces"
+            raise ValueError(
+                (
+                    f"{head} via-point {vid} (at t = {at:g} s)"
+                    if what
+                    else f"via-point {vid} is already at t = {at:g} s"
+                )
+                + ": drag it, or delete it first (a second one there would replace it, eq. 5)"
+            )
+
+    @staticmethod
+    def _displaced(s: Session, name: str, t: float) -> int | None:
+        """The via-point of track ``name`` that a new point at time ``t`` would replace by eq.
+        (5) (the nearest current point of a model, when closer than its zeta), or None."""
+        base = s.models[name]._base()
+        models = getattr(base, "models", [base])  # a mixture's local models, each by its eq. (5)
+        ids = {mid: vid for vid, mid in s.mids.items() if s.via[vid].track == name}
+        for m in models:
+            aset = getattr(m, "_set", None)
+            if aset is None:  # ProMP: no eq. (5); a point within half a step counts as there
+                zeta = 0.5 * float(np.min(np.diff(s.task.tracks[name].ref.s[:, 0])))
+                near = [v for v, w in s.via.items() if w.track == name]
+                hit = [v for v in near if abs(float(s.via[v].s[0]) - t) < zeta]
+                return hit[0] if hit else None
+            plan = aset.plan_add(-1, m._check_point(np.array([t]), aset.mu[0], None))
+            if plan.kind == "replace":
+                kind, i = aset.stacks[plan.slot][-1]
+                if kind == "via" and i in ids:
+                    return ids[i]
+        return None
 
     def _add_at(self, t: float) -> None:
         s = self._session()

@@ -417,7 +417,21 @@ def test_guidance_onto_a_via_point_is_refused(connect: Any) -> None:
     c.click("Guide", "down")
     assert wait_until(lambda: any("guidance down refused" in e for e in app.errors), 20)
     assert app.wait_idle(20) and len(app.session.via) == n and len(app.session.log) == log
-    assert "already at t = 2 s" in app.errors[-1]
+    assert "its point at t = 2.02 s would replace via-point 0 (at t = 2 s)" in app.errors[-1]
+    # Near a via-point but nearer a reference input: eq. (5) of iKMP replaces that input, not
+    # the via-point, and the guidance goes through (it was refused). (Each local model of MiKMP
+    # applies eq. (5) among its own points: those without that input would replace it.)
+    c.set_gui("Method", "iKMP")
+    assert wait_until(lambda: app.session.method == "iKMP", 30) and app.wait_idle(30)
+    c.set_gui("Input time", 5.0)
+    assert wait_until(lambda: abs(app.g_time.value - 5.0) < 1e-9)
+    c.click("Add via-point at this time")
+    assert wait_until(lambda: len(app.session.via) == n + 1, 20) and app.wait_idle(20)
+    app.frame = 40  # t = 4.04 s; its second point at 5.04 s, 0.04 s from the via-point
+    errors = len(app.errors)
+    c.click("Guide", "up")
+    assert wait_until(lambda: len(app.session.via) == n + 3, 20) and app.wait_idle(20)
+    assert len(app.errors) == errors
 
 
 def test_transport_basket_and_hand_perturbation(connect: Any) -> None:
