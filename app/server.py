@@ -799,7 +799,9 @@ class TabApp:
             "y": uplot.Scale(auto=False, range=new),
         }
 
-    def _refresh_selected(self) -> None:
+    def _refresh_selected(self, keep: bool = True) -> None:
+        """The Selected list of the session's via-points; ``keep``: the selection stays when its
+        point does (else, or after a rebuild, none)."""
         s = self._session()
 
         def label(vid: int, v: Any) -> str:
@@ -812,7 +814,7 @@ class TabApp:
         opts = ("none", *(label(vid, v) for vid, v in s.via.items()))
         current = self.g_select.value
         self.g_select.options = opts
-        self.g_select.value = current if current in opts else "none"
+        self.g_select.value = current if keep and current in opts else "none"
 
     def _readout(self, extra: dict[str, float] | None = None) -> None:
         s = self.session
@@ -868,7 +870,7 @@ class TabApp:
             self.scene.build(session, progress=lambda m: self._note(note, m))
             self._rebuild_task_gui()
             self._after_model(full=True)
-            self._refresh_selected()
+            self._refresh_selected(keep=False)  # (a label alike in the new session is not it)
         finally:
             if own and note is not None:
                 note.remove()

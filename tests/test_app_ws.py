@@ -620,6 +620,13 @@ def test_add_and_delete_a_via_point_from_the_page(connect: Any) -> None:
     c.click("Delete selected")
     assert wait_until(lambda: any("no via-point selected" in e for e in app.errors), 20)
     assert len(app.session.via) == n
+    # A selection does not outlive a rebuild: the next letter's point 0 has the same label.
+    label0 = next(o for o in app.g_select.options if o.startswith("0:"))
+    c.set_gui("Selected", label0)
+    assert wait_until(lambda: app.g_select.value == label0)
+    c.set_gui("Letter", "A")
+    assert wait_until(lambda: app.session.task.label == "A", 30) and app.wait_idle(30)
+    assert app.g_select.value == "none"
 
 
 # ---------------------------------------------------------------------------- audit defects
