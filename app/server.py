@@ -900,6 +900,7 @@ class TabApp:
                 pass
 
     def _open_task(self, name: str, letter: str | None) -> None:
+        before = self.session.method if self.session is not None else None
         note = self._progress(f"Building the {name} task")
         try:
             if self.session is None:
@@ -909,14 +910,13 @@ class TabApp:
                 a: dict[str, Any] = {"type": "task", "task": name}
                 if letter is not None:
                     a["letter"] = letter
-                before = s.method
                 s.apply(a)
         finally:
             if note is not None:
                 note.remove()
         self._install(s, f"Drawing the {name} task")
         msg = s.task.describe() or f"The {name} task"
-        if self.session is s and "before" in locals() and before != s.method:
+        if before is not None and before != s.method:
             msg += (
                 f"  \n{before} takes time input and vector outputs only: this task runs {s.method}"
             )
@@ -1127,14 +1127,14 @@ class TabApp:
             if vid is None:
                 continue
             at = float(s.via[vid].s[0])
-            head = f"{what}: its point at t = {t:.3g} s would replace" if what else "replaces"
+            head = (
+                f"{what}: its point at t = {t:.3g} s would replace via-point {vid} "
+                f"(at t = {at:g} s)"
+                if what
+                else f"via-point {vid} is already at t = {at:g} s"
+            )
             raise ValueError(
-                (
-                    f"{head} via-point {vid} (at t = {at:g} s)"
-                    if what
-                    else f"via-point {vid} is already at t = {at:g} s"
-                )
-                + ": drag it, or delete it first (a second one there would replace it, eq. 5)"
+                f"{head}: drag it, or delete it first (a second one there would replace it, eq. 5)"
             )
 
     @staticmethod
@@ -1250,8 +1250,7 @@ class TabApp:
         wanted = pos - planned
         delta = np.clip(wanted, -MAX_PERTURB, MAX_PERTURB)
         if np.linalg.norm(delta) > MAX_PERTURB:
-            # (just inside: the rescaled norm can round to 0.30000000000000004, refused)
-            delta *= MAX_PERTURB * (1.0 - 1e-12) / np.linalg.norm(delta)
+            delta *= MAX_PERTURB / np.linalg.norm(delta)
         s.apply({"type": "perturb", "delta": delta.tolist()})
         end = phase == "end"
         self._after_model(full=end, fast=not end)
@@ -1476,7 +1475,7 @@ class TabApp:
         s: Session | None = None
         try:
             try:
-                s = session_from_first(acts[0], int(doc.get("version", 1)))
+                s = session_from_first(acts[0], doc["version"])
             except ValueError as exc:
                 raise ValueError(f"action 0 (task): {exc}") from None
             t_note = time.monotonic()
@@ -1542,7 +1541,7 @@ class TabApp:
         done = 0
         try:
             try:
-                s = session_from_first(acts[0], int(doc.get("version", 1)))
+                s = session_from_first(acts[0], doc["version"])
             except ValueError as exc:
                 raise ValueError(f"action 0 (task): {exc}") from None
             self._install(s, "Replaying", close_old=False, note=note)

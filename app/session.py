@@ -748,7 +748,8 @@ class Session:
         if self.task.name != "transport":
             raise ValueError("the hand perturbation is part of the transport task")
         delta = _floats(a.get("delta"), "perturbation delta", 3)
-        if np.linalg.norm(delta) > MAX_PERTURB:
+        # (a rounding above: a delta rescaled to the limit can come out 0.30000000000000004)
+        if np.linalg.norm(delta) > MAX_PERTURB * (1.0 + 1e-12):
             raise ValueError(f"perturbation larger than {MAX_PERTURB:g} m")
         self.perturbation = delta
         return Change("perturb"), [{"type": "perturb", "delta": delta.tolist()}]
@@ -1083,10 +1084,11 @@ def session_from_first(first: dict[str, Any], version: int = VERSION) -> Session
 
 def replay_actions(doc: dict[str, Any]) -> Session:
     """A fresh session with every action of ``doc`` applied (no waiting); ``ValueError`` names the
-    failing action."""
+    failing action. A ``doc`` without a version (e.g. ``{"actions": session.log}``) is of the
+    current one."""
     acts = doc["actions"]
     try:
-        s = session_from_first(acts[0], int(doc.get("version", VERSION)))
+        s = session_from_first(acts[0], doc.get("version", VERSION))
     except ValueError as exc:
         raise ValueError(f"action 0 (task): {exc}") from None
     for i, a in enumerate(acts[1:], start=1):

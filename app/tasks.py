@@ -390,7 +390,7 @@ class WritingTask(Task):
         self.tracks = {"main": Track("main", ref, ("x", "y"), True, None, list(demos.outputs), ins)}
         self._kh_range = _writing_kh_range(self.t_end)
         self.defaults = Params((_writing_kh(self.t_end),), (1.0,), 4)
-        #: lambda for these demos' size (:func:`_writing_lambda`): 1 for a letter's; the page
+        #: lambda for these demos' size (:func:`_writing_lambda`); the page
         #: applies it, as a recorded change, after an upload.
         self.sized_lambda = _writing_lambda(half)
         self.title = f"Writing: {self.label} ({demos.n_demos} demos, N = {self.n_points})"
@@ -514,8 +514,8 @@ class ObstacleTask(Task):
 #: Hyperparameters (right arm, left arm). The paper's (kh 0.0015 / 0.04, lambda 10 / 0.1) assume
 #: its own units: with time in seconds and poses in metres and radians they over-smooth (the right
 #: hand misses its own reference by 0.23 m and 54 degrees, and the hands come within 0.18 m
-#: while carrying a 0.30 m basket). With these the hands stay at least 0.295 m apart for both
-#: baskets (Session("transport") on ikmp.datasets.transport, top and bottom basket).
+#: while carrying a 0.30 m basket). With these the hands stay more than 0.29 m apart for both
+#: baskets (tests/test_app_session.py checks it, on Session("transport")).
 TRANSPORT_KH = (1.0, 10.0)
 TRANSPORT_LAMBDA = (1.0, 1.0)
 

@@ -61,8 +61,8 @@ class GMR:
         self.offset_ = X.mean(axis=0)
         scale = X.std(axis=0)
         # A column whose spread is at the rounding level of the data is constant: standardised by
-        # that spread, the ridge would be relative to rounding noise (a constant orientation's
-        # tangent coordinates come out of the chart as 1e-16 noise), leaving a singular reference.
+        # that spread, the ridge would be relative to rounding noise (the tangent coordinates of
+        # a constant orientation, out of the chart), leaving a singular reference.
         tiny = CONSTANT_SPREAD * (np.abs(self.offset_) + scale.max(initial=0.0))
         self.scale_ = np.where(scale > tiny, scale, 1.0)
         Z = (X - self.offset_) / self.scale_

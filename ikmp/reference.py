@@ -197,9 +197,9 @@ class ReferenceTrajectory:
         exponent = np.round(np.log2(np.where(mag > 0, mag, 1.0))).astype(np.int64)
         # An output column constant to rounding (its spread below CONSTANT_SPREAD of the largest
         # output magnitude, e.g. the tangent coordinates of a constant orientation: rounding
-        # noise of 1e-16) keeps no scale of its own: the ridge it gets (reg_covar in the scaled
-        # units) would be relative to that rounding, and a variance of 1e-36 left K + lambda
-        # Sigma singular. It takes the largest scale of the other outputs.
+        # noise) keeps no scale of its own: the ridge it gets (reg_covar in the scaled
+        # units) would be relative to that rounding, and a variance of the rounding squared left
+        # K + lambda Sigma singular. It takes the largest scale of the other outputs.
         out = np.arange(X.shape[1]) >= I
         flat = out & (X.std(axis=0) <= CONSTANT_SPREAD * mag[out].max())
         if flat.any():

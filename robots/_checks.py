@@ -46,22 +46,27 @@ def flag(x: object, name: str) -> bool:
     return bool(x)
 
 
-def real(x: object, name: str) -> float:
-    """A finite real number."""
+def _number(x: object, name: str) -> float:
+    """A real number (no booleans, strings or other objects), not yet checked to be finite."""
     if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
         raise ValueError(f"{name} must be a number, got {x!r}")
-    if not math.isfinite(float(x)):
-        raise ValueError(f"{name} must be finite, got {x!r}")
     return float(x)
+
+
+def real(x: object, name: str) -> float:
+    """A finite real number."""
+    v = _number(x, name)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {x!r}")
+    return v
 
 
 def positive(x: object, name: str) -> float:
     """A finite real number > 0."""
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {x!r}")
-    if not (math.isfinite(float(x)) and float(x) > 0.0):
+    v = _number(x, name)
+    if not (math.isfinite(v) and v > 0.0):
         raise ValueError(f"{name} must be a finite number > 0, got {x!r}")
-    return float(x)
+    return v
 
 
 def count(x: object, name: str, low: int, high: int | None = None) -> int:

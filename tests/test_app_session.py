@@ -1058,8 +1058,10 @@ def test_pose_tracks_are_learned_about_their_average_position() -> None:
     q = s.pred["left"].mean[:, 3:]
     assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
     s.apply({"type": "perturb", "delta": [0.0, 0.0, 0.0]})
-    R = s.pred["right"].mean[:, :3]
-    assert np.linalg.norm(R - s.pred["left"].mean[:, :3], axis=1).min() > 0.29  # the basket
+    for basket in ("top", "bottom"):  # the hands hold the 0.30 m basket (app.tasks says so)
+        s.apply({"type": "basket", "which": basket})
+        R, L = s.pred["right"].mean[:, :3], s.pred["left"].mean[:, :3]
+        assert np.linalg.norm(R - L, axis=1).min() > 0.29
 
 
 def test_sessions_of_file_version_1_replay_as_recorded() -> None:

@@ -377,6 +377,16 @@ def test_cli_warns_for_every_interface() -> None:
     assert "every network interface" in r.stderr and r.returncode == 2
 
 
+def _paused_obstacle_task(connect: Any) -> tuple[Any, Any]:
+    """A tab on the obstacle task, its playback stopped (the frame stays where a test puts it)."""
+    c, app = connect()
+    c.set_gui("Task", "obstacle")
+    assert wait_until(lambda: app.session.task.name == "obstacle", 60) and app.wait_idle(60)
+    app.playing = False
+    time.sleep(0.1)
+    return c, app
+
+
 def test_obstacle_task_guidance_buttons(connect: Any) -> None:
     c, app = connect()
     c.set_gui("Task", "obstacle")
@@ -403,11 +413,7 @@ def test_obstacle_task_guidance_buttons(connect: Any) -> None:
 def test_guidance_onto_a_via_point_is_refused(connect: Any) -> None:
     """Guidance whose points fall at a via-point's time replaced it (eq. 5) with no message; its
     gizmo stayed on screen and moved nothing. It is refused, as a second add there is."""
-    c, app = connect()
-    c.set_gui("Task", "obstacle")
-    assert wait_until(lambda: app.session.task.name == "obstacle", 60) and app.wait_idle(60)
-    app.playing = False
-    time.sleep(0.1)
+    c, app = _paused_obstacle_task(connect)
     s = app.session
     times = {round(float(v.s[0]), 6): vid for vid, v in s.via.items()}
     app.frame = 20  # t = 2.02 s: the opening's point at 2 s is within zeta
@@ -481,7 +487,8 @@ def test_transport_basket_and_hand_perturbation(connect: Any) -> None:
     c.drag("/perturb/right_hand", diag, owner, "start")
     c.drag("/perturb/right_hand", diag, owner, "end")
     assert wait_until(lambda: app.session.perturbation[1] < -0.1, 30) and app.wait_idle(30)
-    assert np.linalg.norm(app.session.perturbation) <= 0.3 and app.errors == []
+    assert_allclose(np.linalg.norm(app.session.perturbation), 0.3, rtol=1e-12)  # at the limit
+    assert app.errors == []
 
 
 def test_export_replay_as_standalone_html(connect: Any) -> None:
@@ -1062,11 +1069,7 @@ def test_extreme_drags_stay_in_the_workspace(connect: Any, far: float) -> None:
 
 
 def test_guidance_at_the_last_frame_is_applied_at_the_last_valid_time(connect: Any) -> None:
-    c, app = connect()
-    c.set_gui("Task", "obstacle")
-    assert wait_until(lambda: app.session.task.name == "obstacle", 60) and app.wait_idle(60)
-    app.playing = False
-    time.sleep(0.1)
+    c, app = _paused_obstacle_task(connect)
     s = app.session
     app.frame = len(s.pred["main"].S) - 1
     n = len(s.via)
